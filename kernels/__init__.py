@@ -1,0 +1,1 @@
+"""Warp kernels of radarmap (installed as ``radarmap.kernels``)."""
