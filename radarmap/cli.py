@@ -1,2 +1,190 @@
-def main() -> None:
-    print("hi")
+"""The ``radarmap`` command line."""
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from tqdm import tqdm
+
+from radarmap.filter import PhdConfig
+from radarmap.measurement import SingleBounceModel
+from radarmap.scenario import ScenarioError, builtin_scenarios, load_scenario
+from radarmap.simulate import RunResult, monte_carlo
+from radarmap.study import MATCHED, PAPER, filter_config, reproduce_paper, write_simulation
+
+DESCRIPTION = """\
+radarmap maps walls (specular reflectors) and point scatterers from the range-azimuth
+detections of a UE-centric mmWave radar, with the EK-PHD filter of Talvitie et al. (2021)."""
+
+
+def _progress(enabled: bool) -> Callable[[str, int], Callable[[RunResult], None]]:
+    def make(label: str, total: int) -> Callable[[RunResult], None]:
+        bar = tqdm(total=total, desc=label, unit="run", disable=not enabled, leave=True)
+
+        def on_run(_: RunResult) -> None:
+            bar.update(1)
+            if bar.n >= total:
+                bar.close()
+
+        return on_run
+
+    return make
+
+
+def _add_filter_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("filter")
+    group.add_argument(
+        "--filter-noise",
+        choices=[PAPER, MATCHED],
+        default=PAPER,
+        help="the filter's measurement covariance: the paper's diag(0.1 m^2, 0.01 rad^2) "
+        "(default, as in the paper) or the data's own diag(0.01, 0.001)",
+    )
+    group.add_argument(
+        "--jacobian",
+        choices=["exact", "paper"],
+        default="exact",
+        help="reflector prediction Jacobian: exact derivative (default) or the paper's form",
+    )
+    group.add_argument(
+        "--merge-threshold",
+        type=float,
+        default=PhdConfig.merge_threshold,
+        metavar="U",
+        help="merge components within this squared Mahalanobis distance (default: %(default)s)",
+    )
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    step_m = args.step if args.step is not None else scenario.step_m
+    base = PhdConfig(reflector_jacobian=args.jacobian, merge_threshold=args.merge_threshold)
+    config = filter_config(args.filter_noise, base)
+    model = SingleBounceModel(
+        detection_probability=args.detection_probability, clutter_rate=args.clutter_rate
+    )
+    on_run = _progress(not args.quiet)(f"{scenario.name} @ {step_m:g} m", args.runs)
+    results = monte_carlo(scenario, step_m, args.runs, args.seed, model, config, on_run)
+    extra = {
+        "seed": args.seed,
+        "model": "single-bounce",
+        "filter_noise": args.filter_noise,
+        "jacobian": args.jacobian,
+        "detection_probability": args.detection_probability,
+        "clutter_rate": args.clutter_rate,
+    }
+    metrics = write_simulation(Path(args.out), scenario, results, step_m, extra)
+    summary = {k: metrics[k] for k in ("runs", "step_m", "gospa_mean", "rmse_mean_m")}
+    summary["online_gospa_mean"] = metrics["online"]["gospa_mean"]
+    summary["online_rmse_mean_m"] = metrics["online"]["rmse_mean_m"]
+    print(json.dumps(summary))
+    print(f"wrote {args.out}/metrics.json, estimates.jsonl, maps.json, map.png, per_step.png")
+    return 0
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    steps = tuple(args.steps)
+    doc = reproduce_paper(
+        Path(args.out), scenario, args.runs, args.seed, steps, _progress(not args.quiet)
+    )
+    print((Path(args.out) / "results.md").read_text(), end="")
+    print(f"wrote {args.out}/fig3_maps.png, fig4_sampling.png, fig5_per_sample.png, results.*")
+    return 0 if doc["table"] else 1
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    args.scenario, args.step, args.runs, args.seed = "corridor", 0.1, 1, 0
+    args.filter_noise, args.jacobian = PAPER, "exact"
+    args.merge_threshold = PhdConfig.merge_threshold
+    args.detection_probability, args.clutter_rate = 1.0, 0.0
+    return _cmd_simulate(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every sub-command."""
+    parser = argparse.ArgumentParser(prog="radarmap", description=DESCRIPTION)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sim = sub.add_parser(
+        "simulate",
+        help="simulate a UE walking a scenario, map it, and score the map",
+        description="Simulate detections along the scenario's UE track with the single-bounce "
+        "model, run the EK-PHD filter, post-process the map and score it against the truth "
+        "(GOSPA with c = 1 m, p = 2, alpha = 2; RMSE over assigned pairs). Writes "
+        "metrics.json, estimates.jsonl (one line per run and step), maps.json, map.png "
+        "and per_step.png into --out.",
+    )
+    sim.add_argument(
+        "scenario",
+        help=f"a scenario JSON file or a built-in name ({', '.join(builtin_scenarios())})",
+    )
+    sim.add_argument(
+        "--step",
+        type=float,
+        default=None,
+        metavar="M",
+        help="sampling interval along the track in metres (default: the scenario's)",
+    )
+    sim.add_argument("--runs", type=int, default=1, metavar="N", help="Monte Carlo runs")
+    sim.add_argument("--seed", type=int, default=0, help="random seed of the whole study")
+    sim.add_argument("--out", default="out/simulate", metavar="DIR", help="output folder")
+    sim.add_argument(
+        "--detection-probability",
+        type=float,
+        default=1.0,
+        metavar="P",
+        help="probability that a visible landmark is detected (default 1)",
+    )
+    sim.add_argument(
+        "--clutter-rate",
+        type=float,
+        default=0.0,
+        metavar="RATE",
+        help="mean number of clutter detections per scan (default 0)",
+    )
+    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_filter_options(sim)
+    sim.set_defaults(func=_cmd_simulate)
+
+    rep = sub.add_parser(
+        "reproduce",
+        help="the paper's Fig. 3, 4 and 5 and their table (single-bounce model)",
+        description="Run the paper's single-bounce study at several sampling intervals, with "
+        "the paper's filter noise and with matched noise, and write fig3_maps.png, "
+        "fig4_sampling.png, fig5_per_sample.png, results.json and results.md.",
+    )
+    rep.add_argument("--scenario", default="corridor", help="scenario (default: corridor)")
+    rep.add_argument("--runs", type=int, default=100, metavar="N", help="runs per setting")
+    rep.add_argument("--seed", type=int, default=0)
+    rep.add_argument("--steps", type=float, nargs="+", default=[1.0, 0.5, 0.1], metavar="M")
+    rep.add_argument("--out", default="out/paper", metavar="DIR")
+    rep.add_argument("--quiet", action="store_true")
+    rep.set_defaults(func=_cmd_reproduce)
+
+    demo = sub.add_parser("demo", help="the built-in corridor end to end, one run at 0.1 m")
+    demo.add_argument("--out", default="out/demo", metavar="DIR")
+    demo.add_argument("--quiet", action="store_true")
+    demo.set_defaults(func=_cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``radarmap`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "runs", 1) < 1:
+        parser.error("--runs: must be >= 1")
+    if getattr(args, "step", None) is not None and not args.step > 0:
+        parser.error("--step: must be > 0")
+    try:
+        return args.func(args)
+    except (ScenarioError, ValueError) as exc:
+        print(f"radarmap: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

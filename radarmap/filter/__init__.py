@@ -1,0 +1,31 @@
+"""The EK-PHD filter of the paper, as small composable parts over numpy arrays."""
+
+from radarmap.filter.birth import MeasurementDrivenBirth
+from radarmap.filter.config import PhdConfig
+from radarmap.filter.mixture import GaussianMixture
+from radarmap.filter.models import (
+    RangeBearingModel,
+    ReflectorTransition,
+    ScattererTransition,
+    wrap_angle,
+)
+from radarmap.filter.phd import EKPHDFilter, StepResult
+from radarmap.filter.predictor import PhdPredictor
+from radarmap.filter.reducer import MixtureReducer
+from radarmap.filter.updater import PhdUpdater, UpdateResult
+
+__all__ = [
+    "EKPHDFilter",
+    "GaussianMixture",
+    "MeasurementDrivenBirth",
+    "MixtureReducer",
+    "PhdConfig",
+    "PhdPredictor",
+    "PhdUpdater",
+    "RangeBearingModel",
+    "ReflectorTransition",
+    "ScattererTransition",
+    "StepResult",
+    "UpdateResult",
+    "wrap_angle",
+]

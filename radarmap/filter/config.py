@@ -1,0 +1,76 @@
+"""Parameters of the EK-PHD filter, with the paper's values as defaults (Sec. IV-A.2)."""
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PhdConfig:
+    """Every parameter of the paper's EK-PHD filter.
+
+    Defaults are the paper's ray-tracing parameterisation, which the paper also uses on the
+    single-bounce data: Sigma = diag(0.1 m^2, 0.01 rad^2), lambda_c = 1e-3, P_D = P_S = 0.9,
+    P_B = 1e-3, pruning 1e-3, merging 50, capping 50, gating 4.6052 (chi-square, 2 dof, 90 %).
+
+    ``merge_threshold`` is not defined by the paper. radarmap reads it as Vo and Ma's (2006)
+    threshold U on the squared Mahalanobis distance (m_i - m_j)^T P_i^-1 (m_i - m_j) from the
+    heaviest remaining component j; only components of the same landmark type are merged.
+
+    ``reflector_jacobian`` selects the prediction Jacobian of reflector incidence points:
+    ``"exact"`` is the derivative of f(m) = m + (v^T u(m)) u(m); ``"paper"`` is the paper's
+    F = I + t du, which treats t = v^T u as a constant.
+
+    ``extraction_threshold`` (not in the paper) is the PHD mass a birth's components must carry
+    at a step to count as a landmark estimate there (Vo and Ma's 0.5).
+    ``min_track_samples``: the paper removes trajectories of three samples or fewer, so 4.
+    """
+
+    measurement_cov: np.ndarray = field(default_factory=lambda: np.diag([0.1, 0.01]))
+    clutter_intensity: float = 1e-3
+    detection_probability: float = 0.9
+    survival_probability: float = 0.9
+    birth_weight: float = 1e-3
+    prune_threshold: float = 1e-3
+    merge_threshold: float = 50.0
+    max_components: int = 50
+    gate_threshold: float = 4.6052
+    extraction_threshold: float = 0.5
+    min_track_samples: int = 4
+    reflector_jacobian: Literal["exact", "paper"] = "exact"
+
+    def __post_init__(self) -> None:
+        cov = np.asarray(self.measurement_cov, dtype=np.float64)
+        if cov.shape != (2, 2) or not np.all(np.isfinite(cov)):
+            raise ValueError("measurement_cov: must be a finite 2x2 matrix")
+        if not np.allclose(cov, cov.T) or np.any(np.linalg.eigvalsh(cov) <= 0):
+            raise ValueError("measurement_cov: must be symmetric positive definite")
+        object.__setattr__(self, "measurement_cov", cov)
+        probabilities = {
+            "detection_probability": self.detection_probability,
+            "survival_probability": self.survival_probability,
+        }
+        for name, value in probabilities.items():
+            if not 0.0 < value <= 1.0:
+                raise ValueError(f"{name}: must be in (0, 1], got {value}")
+        positive = {
+            "clutter_intensity": self.clutter_intensity,
+            "birth_weight": self.birth_weight,
+            "merge_threshold": self.merge_threshold,
+            "gate_threshold": self.gate_threshold,
+            "extraction_threshold": self.extraction_threshold,
+        }
+        for name, value in positive.items():
+            if not (np.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name}: must be a finite number > 0, got {value}")
+        if not (np.isfinite(self.prune_threshold) and self.prune_threshold >= 0.0):
+            raise ValueError(f"prune_threshold: must be >= 0, got {self.prune_threshold}")
+        if int(self.max_components) < 1:
+            raise ValueError(f"max_components: must be >= 1, got {self.max_components}")
+        if int(self.min_track_samples) < 1:
+            raise ValueError(f"min_track_samples: must be >= 1, got {self.min_track_samples}")
+        if self.reflector_jacobian not in ("exact", "paper"):
+            raise ValueError(
+                f"reflector_jacobian: must be 'exact' or 'paper', got {self.reflector_jacobian!r}"
+            )

@@ -1,0 +1,266 @@
+"""From the filter's per-step posteriors to a map: landmark extraction and the paper's
+post-processing (Sec. IV-A.2, NOTES 7).
+
+A *landmark* is a birth id: both type hypotheses born from one detection share it. At every
+step, :func:`extract_landmarks` summarises the posterior per (birth id, type): its PHD mass and
+its heaviest component. A birth is *present* at a step when its mass over both types reaches
+the extraction threshold; its *trajectory* is the list of steps where it is present.
+
+Post-processing (offline, :func:`postprocess`): drop trajectories of fewer than
+``min_track_samples`` samples (the paper: three or fewer), and keep for each birth the type
+with the highest average weight over its trajectory. Each reflector becomes a wall segment,
+each scatterer a point. :class:`OnlineMap` applies the same two rules causally, with only the
+steps seen so far, as a live map would.
+"""
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from radarmap.filter.mixture import GaussianMixture
+from radarmap.landmark import LandmarkType
+
+
+@dataclass(frozen=True)
+class LandmarkEstimates:
+    """The per-step estimates: one row per (birth id, type) present in the posterior."""
+
+    step: int
+    ue_xy: np.ndarray  # (2,)
+    birth_ids: np.ndarray  # (L,) int64
+    types: np.ndarray  # (L,) int8
+    xy: np.ndarray  # (L, 2) mean of the heaviest component of the group
+    covs: np.ndarray  # (L, 2, 2) its covariance
+    weights: np.ndarray  # (L,) summed weight of the group
+
+    def to_dict(self) -> dict:
+        """JSON-ready form."""
+        return {
+            "step": self.step,
+            "ue": self.ue_xy.tolist(),
+            "landmarks": [
+                {
+                    "type": LandmarkType(int(t)).label,
+                    "birth_id": int(b),
+                    "x": float(p[0]),
+                    "y": float(p[1]),
+                    "covariance": c.tolist(),
+                    "weight": float(w),
+                }
+                for b, t, p, c, w in zip(
+                    self.birth_ids, self.types, self.xy, self.covs, self.weights, strict=True
+                )
+            ],
+        }
+
+
+def extract_landmarks(
+    step: int, ue_xy: np.ndarray, posterior: GaussianMixture
+) -> LandmarkEstimates:
+    """Group the posterior by (birth id, type): summed weight, heaviest component's moments."""
+    if len(posterior) == 0:
+        return LandmarkEstimates(
+            step,
+            np.asarray(ue_xy, dtype=np.float64),
+            np.zeros(0, dtype=np.int64),
+            np.zeros(0, dtype=np.int8),
+            np.zeros((0, 2)),
+            np.zeros((0, 2, 2)),
+            np.zeros(0),
+        )
+    key = posterior.birth_ids * 2 + posterior.types
+    order = np.lexsort((-posterior.weights, key))
+    sorted_key = key[order]
+    first = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
+    heads = order[first]
+    group_weight = np.add.reduceat(posterior.weights[order], first)
+    return LandmarkEstimates(
+        step=step,
+        ue_xy=np.asarray(ue_xy, dtype=np.float64),
+        birth_ids=posterior.birth_ids[heads],
+        types=posterior.types[heads],
+        xy=posterior.means[heads],
+        covs=posterior.covs[heads],
+        weights=group_weight,
+    )
+
+
+@dataclass
+class Landmark:
+    """One post-processed landmark: a birth, its chosen type, and its trajectory."""
+
+    birth_id: int
+    type: LandmarkType
+    mean_weight: float
+    steps: np.ndarray  # (n,) steps where the birth was present with this type
+    xy: np.ndarray  # (n, 2) the estimate of this type at those steps
+    weights: np.ndarray  # (n,) the weight of this type at those steps
+    ue_xy: np.ndarray  # (n, 2) the UE position at those steps
+
+    def wall_segment(self) -> np.ndarray:
+        """[x1, y1, x2, y2] of the wall a reflector lies on.
+
+        The wall through incidence point m seen from ue is perpendicular to m - ue; its
+        direction is the weighted mean of those perpendiculars (sign-aligned), through the mean
+        point, and the segment spans the extreme projections of the trajectory onto it. This
+        also works when the UE approaches the wall head-on and the point does not move.
+        """
+        normals = self.xy - self.ue_xy
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        directions = np.stack([-normals[:, 1], normals[:, 0]], axis=1)
+        reference = directions[0]
+        directions *= np.where(directions @ reference < 0.0, -1.0, 1.0)[:, None]
+        direction = directions.sum(axis=0)
+        direction /= np.linalg.norm(direction)
+        centre = self.xy.mean(axis=0)
+        along = (self.xy - centre) @ direction
+        return np.concatenate([centre + along.min() * direction, centre + along.max() * direction])
+
+    def position(self) -> np.ndarray:
+        """The scatterer estimate: its last posterior mean, which has seen every detection."""
+        return self.xy[-1]
+
+
+@dataclass
+class MapEstimate:
+    """The post-processed map of one run."""
+
+    landmarks: list[Landmark] = field(default_factory=list)
+
+    @property
+    def walls(self) -> np.ndarray:
+        """(R, 4) wall segments from the reflectors."""
+        segments = [lm.wall_segment() for lm in self.landmarks if lm.type == LandmarkType.REFLECTOR]
+        return np.array(segments).reshape(-1, 4)
+
+    @property
+    def scatterers(self) -> np.ndarray:
+        """(S, 2) scatterer positions."""
+        points = [lm.position() for lm in self.landmarks if lm.type == LandmarkType.SCATTERER]
+        return np.array(points).reshape(-1, 2)
+
+    def at_step(self, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The landmark estimates at ``step``: positions (L, 2), types (L,), weights (L,)."""
+        xy, types, weights = [], [], []
+        for lm in self.landmarks:
+            hit = np.searchsorted(lm.steps, step)
+            if hit < len(lm.steps) and lm.steps[hit] == step:
+                xy.append(lm.xy[hit])
+                types.append(int(lm.type))
+                weights.append(lm.weights[hit])
+        return np.array(xy).reshape(-1, 2), np.array(types, dtype=np.int8), np.array(weights)
+
+    def to_dict(self) -> dict:
+        """JSON-ready form: walls as segments, scatterers as points, with their lineage."""
+        walls, scatterers = [], []
+        for lm in self.landmarks:
+            entry = {
+                "birth_id": lm.birth_id,
+                "mean_weight": lm.mean_weight,
+                "first_step": int(lm.steps[0]),
+                "last_step": int(lm.steps[-1]),
+                "samples": len(lm.steps),
+            }
+            if lm.type == LandmarkType.REFLECTOR:
+                walls.append({"segment": lm.wall_segment().tolist(), **entry})
+            else:
+                scatterers.append({"position": lm.position().tolist(), **entry})
+        return {"walls": walls, "scatterers": scatterers}
+
+
+def _rows_by_birth(est: LandmarkEstimates) -> tuple[dict[int, dict[int, int]], dict[int, float]]:
+    """Per birth id: its row per type in ``est``, and its mass summed over types."""
+    rows: dict[int, dict[int, int]] = defaultdict(dict)
+    mass: dict[int, float] = defaultdict(float)
+    for r, (b, t, w) in enumerate(zip(est.birth_ids, est.types, est.weights, strict=True)):
+        rows[int(b)][int(t)] = r
+        mass[int(b)] += float(w)
+    return rows, mass
+
+
+def _birth_tracks(
+    history: list[LandmarkEstimates], extraction_threshold: float
+) -> dict[int, list[tuple[int, LandmarkEstimates, dict[int, int]]]]:
+    """For each birth id, the steps where it is present and its rows there, per type."""
+    tracks: dict[int, list[tuple[int, LandmarkEstimates, dict[int, int]]]] = defaultdict(list)
+    for k, est in enumerate(history):
+        rows, mass = _rows_by_birth(est)
+        for b, by_type in rows.items():
+            if mass[b] >= extraction_threshold:
+                tracks[b].append((k, est, by_type))
+    return tracks
+
+
+def _choose_type(track: list[tuple[int, LandmarkEstimates, dict[int, int]]]) -> tuple[int, float]:
+    """The type with the highest average weight over the trajectory, and that average."""
+    totals = np.zeros(len(LandmarkType))
+    for _, est, by_type in track:
+        for t, r in by_type.items():
+            totals[t] += est.weights[r]
+    best = int(np.argmax(totals))
+    return best, float(totals[best] / len(track))
+
+
+def _landmark(birth_id: int, track: list, landmark_type: int, mean_weight: float) -> Landmark:
+    rows = [
+        (k, est, by_type[landmark_type]) for k, est, by_type in track if landmark_type in by_type
+    ]
+    return Landmark(
+        birth_id=birth_id,
+        type=LandmarkType(landmark_type),
+        mean_weight=mean_weight,
+        steps=np.array([k for k, _, _ in rows], dtype=np.int64),
+        xy=np.array([est.xy[r] for _, est, r in rows]).reshape(-1, 2),
+        weights=np.array([est.weights[r] for _, est, r in rows]),
+        ue_xy=np.array([est.ue_xy for _, est, _ in rows]).reshape(-1, 2),
+    )
+
+
+def postprocess(
+    history: list[LandmarkEstimates], extraction_threshold: float = 0.5, min_track_samples: int = 4
+) -> MapEstimate:
+    """The paper's post-processing over a whole run (non-causal)."""
+    landmarks = []
+    for b, track in sorted(_birth_tracks(history, extraction_threshold).items()):
+        if len(track) < min_track_samples:
+            continue
+        landmark_type, mean_weight = _choose_type(track)
+        landmarks.append(_landmark(b, track, landmark_type, mean_weight))
+    return MapEstimate([lm for lm in landmarks if len(lm.steps) > 0])
+
+
+class OnlineMap:
+    """The causal counterpart of :func:`postprocess`: the map as known at each step.
+
+    A birth is shown at step k when it is present at k and has been present at
+    ``min_track_samples`` steps up to k; its type is the one with the highest average weight
+    over those steps.
+    """
+
+    def __init__(self, extraction_threshold: float = 0.5, min_track_samples: int = 4) -> None:
+        self.extraction_threshold = extraction_threshold
+        self.min_track_samples = min_track_samples
+        self._samples: dict[int, int] = defaultdict(int)
+        self._type_weight: dict[int, np.ndarray] = defaultdict(lambda: np.zeros(len(LandmarkType)))
+
+    def update(self, est: LandmarkEstimates) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Add one step; return the shown landmarks: positions (L, 2), types (L,), birth ids."""
+        rows, mass = _rows_by_birth(est)
+        xy, types, births = [], [], []
+        for b, by_type in rows.items():
+            if mass[b] < self.extraction_threshold:
+                continue
+            self._samples[b] += 1
+            for t, r in by_type.items():
+                self._type_weight[b][t] += est.weights[r]
+            best = int(np.argmax(self._type_weight[b]))
+            if self._samples[b] >= self.min_track_samples and best in by_type:
+                xy.append(est.xy[by_type[best]])
+                types.append(best)
+                births.append(b)
+        return (
+            np.array(xy).reshape(-1, 2),
+            np.array(types, dtype=np.int8),
+            np.array(births, dtype=np.int64),
+        )
