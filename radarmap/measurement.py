@@ -253,6 +253,4 @@ def simulate_scans(
     step_m: float | None = None,
 ) -> list[Scan]:
     """Scan at every UE position of ``scenario.ue_positions(step_m)``, steps numbered from 0."""
-    return [
-        model.scan(scenario, ue, k, rng) for k, ue in enumerate(scenario.ue_positions(step_m))
-    ]
+    return [model.scan(scenario, ue, k, rng) for k, ue in enumerate(scenario.ue_positions(step_m))]

@@ -234,9 +234,10 @@ def test_single_static_scatterer_converges() -> None:
     scatterer = np.array([[4.0, 3.0]])
     track = np.stack([np.linspace(0, 8, 81), np.zeros(81)], axis=1)
     history = _walk(EKPHDFilter(), track, lambda ue: _range_bearing(scatterer, ue), rng)
-    final = max(zip(history[-1].weights, history[-1].types, history[-1].xy), key=lambda r: r[0])
-    assert final[1] == LandmarkType.SCATTERER
-    assert np.linalg.norm(final[2] - scatterer[0]) < 0.05
+    last = history[-1]
+    best = int(np.argmax(last.weights))
+    assert last.types[best] == LandmarkType.SCATTERER
+    assert np.linalg.norm(last.xy[best] - scatterer[0]) < 0.05
     estimate = postprocess(history)
     assert len(estimate.landmarks) == 1
     assert estimate.landmarks[0].type == LandmarkType.SCATTERER
@@ -275,7 +276,7 @@ def test_perpendicular_approach_tracks_the_wall_point() -> None:
 def test_step_accepts_empty_detections_and_decays_weights() -> None:
     f = EKPHDFilter(PhdConfig(prune_threshold=1e-6))
     f.step(np.zeros(2), np.array([[2.0, 0.5]]))
-    assert len(f.state) == 2
+    assert len(f.state.mixture) == 2
     result = f.step(np.array([0.1, 0.0]), np.zeros((0, 2)))
     np.testing.assert_allclose(result.posterior.weights, [1e-3 * 0.9 * 0.1] * 2)
     assert len(result.births) == 0

@@ -9,16 +9,18 @@ from radarmap.filter.models import (
     ScattererTransition,
     wrap_angle,
 )
-from radarmap.filter.phd import EKPHDFilter, StepResult
+from radarmap.filter.phd import EKPHDFilter, FilterState, NumpyBatchStepper, StepResult
 from radarmap.filter.predictor import PhdPredictor
 from radarmap.filter.reducer import MixtureReducer
 from radarmap.filter.updater import PhdUpdater, UpdateResult
 
 __all__ = [
     "EKPHDFilter",
+    "FilterState",
     "GaussianMixture",
     "MeasurementDrivenBirth",
     "MixtureReducer",
+    "NumpyBatchStepper",
     "PhdConfig",
     "PhdPredictor",
     "PhdUpdater",

@@ -1,6 +1,13 @@
-"""The EK-PHD filter: predictor, updater, reducer and birth composed into one step."""
+"""The EK-PHD filter: predictor, updater, reducer and birth composed into one step.
 
-from dataclasses import dataclass
+:class:`FilterState` is the whole state of one UE's filter as plain data, so that a service can
+keep many of them and a batched stepper (``radarmap.kernels``) can advance many at once;
+:class:`EKPHDFilter` is the single-UE filter, and :class:`NumpyBatchStepper` the reference
+batched stepper that the Warp one must match.
+"""
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -10,6 +17,20 @@ from radarmap.filter.mixture import GaussianMixture
 from radarmap.filter.predictor import PhdPredictor
 from radarmap.filter.reducer import MixtureReducer
 from radarmap.filter.updater import PhdUpdater
+
+
+@dataclass
+class FilterState:
+    """One UE's filter state between steps.
+
+    ``mixture`` is the last reduced posterior plus the births of the last step; ``ue_xy`` is
+    the UE position of the last step (None before the first).
+    """
+
+    mixture: GaussianMixture = field(default_factory=GaussianMixture.empty)
+    ue_xy: np.ndarray | None = None
+    next_birth_id: int = 0
+    steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -27,10 +48,16 @@ class StepResult:
     gated: np.ndarray  # (M,) bool: detection j fell in some component's gate
 
 
-class EKPHDFilter:
-    """The paper's EK-PHD filter for one UE (Sec. III).
+def as_inputs(ue_xy: np.ndarray, detections: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A UE position (2,) and detections (M, 2) as float64 arrays of those shapes."""
+    ue = np.asarray(ue_xy, dtype=np.float64).reshape(2)
+    return ue, np.asarray(detections, dtype=np.float64).reshape(-1, 2)
 
-    One :meth:`step` per UE position, in order:
+
+class NumpyBatchStepper:
+    """One EK-PHD step (Sec. III) for any number of UEs, one after another, in numpy.
+
+    Per UE, in order:
     1. predict the state (previous posterior plus previous births) to the new UE position;
     2. update with the detections (gating, clutter, missed detections);
     3. prune, merge within type, cap;
@@ -46,23 +73,43 @@ class EKPHDFilter:
         )
         self.reducer = MixtureReducer(c.prune_threshold, c.merge_threshold, c.max_components)
         self.birth = MeasurementDrivenBirth(c.measurement_cov, c.birth_weight)
-        self.state = GaussianMixture.empty()
-        self.ue_xy: np.ndarray | None = None
-        self.steps = 0
-        self.next_birth_id = 0
+
+    def step_one(self, state: FilterState, ue_xy: np.ndarray, detections: np.ndarray) -> StepResult:
+        """Advance ``state`` in place by one step; the step's result."""
+        ue_xy, detections = as_inputs(ue_xy, detections)
+        previous = state.ue_xy if state.ue_xy is not None else ue_xy
+        predicted = self.predictor.predict(state.mixture, previous, ue_xy)
+        update = self.updater.update(predicted, ue_xy, detections)
+        posterior = self.reducer.reduce(update.posterior)
+        births = self.birth.births(ue_xy, detections[~update.gated], state.next_birth_id)
+        result = StepResult(state.steps, ue_xy, posterior, births, update.gated)
+        state.mixture = GaussianMixture.concatenate([posterior, births])
+        state.ue_xy = ue_xy
+        state.next_birth_id += int(np.count_nonzero(~update.gated))
+        state.steps += 1
+        return result
+
+    def step(
+        self,
+        states: Sequence[FilterState],
+        ue_xy: np.ndarray,
+        detections: Sequence[np.ndarray],
+    ) -> list[StepResult]:
+        """Advance every state by one step: UE b is at ``ue_xy[b]`` with ``detections[b]``."""
+        ue_xy = np.asarray(ue_xy, dtype=np.float64).reshape(-1, 2)
+        if not (len(states) == len(ue_xy) == len(detections)):
+            raise ValueError("states, ue_xy and detections must have one entry per UE")
+        return [self.step_one(s, u, d) for s, u, d in zip(states, ue_xy, detections, strict=True)]
+
+
+class EKPHDFilter:
+    """The paper's EK-PHD filter for one UE: a batch of one."""
+
+    def __init__(self, config: PhdConfig | None = None) -> None:
+        self.stepper = NumpyBatchStepper(config)
+        self.config = self.stepper.config
+        self.state = FilterState()
 
     def step(self, ue_xy: np.ndarray, detections: np.ndarray) -> StepResult:
         """Process the detections (M, 2) [range_m, azimuth_rad] made at ``ue_xy``."""
-        ue_xy = np.asarray(ue_xy, dtype=np.float64).reshape(2)
-        detections = np.asarray(detections, dtype=np.float64).reshape(-1, 2)
-        previous = self.ue_xy if self.ue_xy is not None else ue_xy
-        predicted = self.predictor.predict(self.state, previous, ue_xy)
-        update = self.updater.update(predicted, ue_xy, detections)
-        posterior = self.reducer.reduce(update.posterior)
-        births = self.birth.births(ue_xy, detections[~update.gated], self.next_birth_id)
-        self.next_birth_id += int(np.count_nonzero(~update.gated))
-        self.state = GaussianMixture.concatenate([posterior, births])
-        self.ue_xy = ue_xy
-        result = StepResult(self.steps, ue_xy, posterior, births, update.gated)
-        self.steps += 1
-        return result
+        return self.stepper.step_one(self.state, ue_xy, detections)
