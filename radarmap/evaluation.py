@@ -12,6 +12,7 @@ import numpy as np
 from radarmap.geometry import point_segment_distance
 from radarmap.landmark import LandmarkType
 from radarmap.mapping import MapEstimate
+from radarmap.measurement import Scan
 from radarmap.metrics import gospa
 from radarmap.scenario import Scenario
 
@@ -55,40 +56,45 @@ class MapQuality:
     reflectors: int
     scatterers: int
     ghosts: int  # median distance to every true wall and scatterer > GHOST_DISTANCE_M
-    walls_as_scatterers: int  # scatterer landmarks whose samples lie nearest to a true wall
-    scatterers_as_walls: int  # reflector landmarks whose samples lie nearest to a scatterer
+    walls_as_scatterers: int  # scatterer landmarks whose samples match true wall points
+    scatterers_as_walls: int  # reflector landmarks whose samples match true scatterers
 
 
-def _distance_to_truth(points: np.ndarray, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """Distance of each point (n, 2) to the nearest true wall and to the nearest scatterer."""
-    to_wall = np.full(len(points), np.inf)
-    for wall in scenario.walls:
-        to_wall = np.minimum(to_wall, point_segment_distance(points, wall[:2], wall[2:]))
-    to_scatterer = np.full(len(points), np.inf)
+def _distance_to_scene(points: np.ndarray, scenario: Scenario) -> np.ndarray:
+    """Distance of each point (n, 2) to the nearest true wall or scatterer."""
+    nearest = point_segment_distance(points, scenario.walls).min(axis=1)
     if len(scenario.scatterers):
         diff = points[:, None, :] - scenario.scatterers[None, :, :]
-        to_scatterer = np.linalg.norm(diff, axis=2).min(axis=1)
-    return to_wall, to_scatterer
+        nearest = np.minimum(nearest, np.linalg.norm(diff, axis=2).min(axis=1))
+    return nearest
 
 
-def map_quality(estimate: MapEstimate, scenario: Scenario) -> MapQuality:
+def _matched_kind(lm_xy: np.ndarray, lm_steps: np.ndarray, scans: list[Scan]) -> int | None:
+    """The majority kind of the true landmarks nearest to each sample (None if none)."""
+    votes = np.zeros(len(LandmarkType), dtype=np.int64)
+    for xy, k in zip(lm_xy, lm_steps, strict=True):
+        truth = scans[k].truth
+        if len(truth.xy):
+            votes[truth.kind[np.argmin(np.linalg.norm(truth.xy - xy, axis=1))]] += 1
+    return int(np.argmax(votes)) if votes.any() else None
+
+
+def map_quality(estimate: MapEstimate, scenario: Scenario, scans: list[Scan]) -> MapQuality:
     """Ghosts and misclassifications of a post-processed map.
 
-    A landmark is classified by where its per-step estimates lie: nearer to a true scatterer
-    than to any wall (by more than 5 cm, since corner scatterers sit on wall ends) means a
-    scatterer, otherwise a wall.
+    A ghost lies (median over its samples) farther than GHOST_DISTANCE_M from every true wall
+    and scatterer. Otherwise its true kind is the majority kind of the visible true landmark
+    nearest to each of its samples; a landmark of the other type is misclassified.
     """
     ghosts = walls_as_scatterers = scatterers_as_walls = 0
     for lm in estimate.landmarks:
-        to_wall, to_scatterer = _distance_to_truth(lm.xy, scenario)
-        nearest = np.minimum(to_wall, to_scatterer)
-        if np.median(nearest) > GHOST_DISTANCE_M:
+        if np.median(_distance_to_scene(lm.xy, scenario)) > GHOST_DISTANCE_M:
             ghosts += 1
             continue
-        is_scatterer = np.median(to_scatterer) + 0.05 < np.median(to_wall)
-        if lm.type == LandmarkType.SCATTERER and not is_scatterer:
+        kind = _matched_kind(lm.xy, lm.steps, scans)
+        if lm.type == LandmarkType.SCATTERER and kind == LandmarkType.REFLECTOR:
             walls_as_scatterers += 1
-        elif lm.type == LandmarkType.REFLECTOR and is_scatterer:
+        elif lm.type == LandmarkType.REFLECTOR and kind == LandmarkType.SCATTERER:
             scatterers_as_walls += 1
     reflectors = sum(lm.type == LandmarkType.REFLECTOR for lm in estimate.landmarks)
     return MapQuality(

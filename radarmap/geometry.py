@@ -85,7 +85,7 @@ def foot_of_perpendicular(point: ArrayLike, segments: ArrayLike) -> tuple[np.nda
 
 
 def point_segment_distance(points: ArrayLike, segments: ArrayLike) -> np.ndarray:
-    """Euclidean distance ``(P, N)`` from each point to each closed segment."""
+    """Euclidean distance ``(P, N)`` from each point to each closed segment ``(N, 4)``."""
     pts = _as_points(points)
     seg = _as_segments(segments)
     a = seg[None, :, :2]

@@ -67,7 +67,7 @@ def evaluate_run(
         online_xy=online_xy,
         postprocessed=score_steps(truth, post_xy),
         online=score_steps(truth, online_xy),
-        quality=map_quality(estimate, scenario),
+        quality=map_quality(estimate, scenario, scans),
     )
 
 
