@@ -12,7 +12,7 @@ from radarmap.filter import PhdConfig
 from radarmap.measurement import SingleBounceModel
 from radarmap.scenario import ScenarioError, builtin_scenarios, load_scenario
 from radarmap.simulate import RunResult, monte_carlo
-from radarmap.study import MATCHED, PAPER, filter_config, reproduce_paper, write_simulation
+from radarmap.study import PRESETS, filter_config, reproduce_paper, write_simulation
 
 DESCRIPTION = """\
 radarmap maps walls (specular reflectors) and point scatterers from the range-azimuth
@@ -36,11 +36,13 @@ def _progress(enabled: bool) -> Callable[[str, int], Callable[[RunResult], None]
 def _add_filter_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("filter")
     group.add_argument(
-        "--filter-noise",
-        choices=[PAPER, MATCHED],
-        default=PAPER,
-        help="the filter's measurement covariance: the paper's diag(0.1 m^2, 0.01 rad^2) "
-        "(default, as in the paper) or the data's own diag(0.01, 0.001)",
+        "--preset",
+        choices=sorted(PRESETS),
+        default="paper",
+        help="filter parameters: 'paper' = every value of the paper, Sigma = diag(0.1 m^2, "
+        "0.01 rad^2) (default, as the paper ran it); 'matched' = the same with the data's "
+        "noise diag(0.01, 0.001); 'tuned' = radarmap's settings (matched noise, 99.9 %% gate, "
+        "merging U = 4, wall on type ties)",
     )
     group.add_argument(
         "--jacobian",
@@ -51,17 +53,24 @@ def _add_filter_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--merge-threshold",
         type=float,
-        default=PhdConfig.merge_threshold,
+        default=None,
         metavar="U",
-        help="merge components within this squared Mahalanobis distance (default: %(default)s)",
+        help="merge same-type components within this squared Mahalanobis distance "
+        "(default: the preset's; the paper's 50)",
     )
+
+
+def _config_from_args(args: argparse.Namespace) -> PhdConfig:
+    overrides: dict = {"reflector_jacobian": args.jacobian}
+    if args.merge_threshold is not None:
+        overrides["merge_threshold"] = args.merge_threshold
+    return filter_config(args.preset, **overrides)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     step_m = args.step if args.step is not None else scenario.step_m
-    base = PhdConfig(reflector_jacobian=args.jacobian, merge_threshold=args.merge_threshold)
-    config = filter_config(args.filter_noise, base)
+    config = _config_from_args(args)
     model = SingleBounceModel(
         detection_probability=args.detection_probability, clutter_rate=args.clutter_rate
     )
@@ -70,7 +79,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     extra = {
         "seed": args.seed,
         "model": "single-bounce",
-        "filter_noise": args.filter_noise,
+        "preset": args.preset,
+        "merge_threshold": config.merge_threshold,
         "jacobian": args.jacobian,
         "detection_probability": args.detection_probability,
         "clutter_rate": args.clutter_rate,
@@ -97,8 +107,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     args.scenario, args.step, args.runs, args.seed = "corridor", 0.1, 1, 0
-    args.filter_noise, args.jacobian = PAPER, "exact"
-    args.merge_threshold = PhdConfig.merge_threshold
+    args.preset, args.jacobian, args.merge_threshold = "paper", "exact", None
     args.detection_probability, args.clutter_rate = 1.0, 0.0
     return _cmd_simulate(args)
 
@@ -152,8 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser(
         "reproduce",
         help="the paper's Fig. 3, 4 and 5 and their table (single-bounce model)",
-        description="Run the paper's single-bounce study at several sampling intervals, with "
-        "the paper's filter noise and with matched noise, and write fig3_maps.png, "
+        description="Run the paper's single-bounce study at several sampling intervals, for "
+        "each filter preset (paper, matched, tuned), and write fig3_maps.png, "
         "fig4_sampling.png, fig5_per_sample.png, results.json and results.md.",
     )
     rep.add_argument("--scenario", default="corridor", help="scenario (default: corridor)")

@@ -8,7 +8,8 @@ the extraction threshold; its *trajectory* is the list of steps where it is pres
 
 Post-processing (offline, :func:`postprocess`): drop trajectories of fewer than
 ``min_track_samples`` samples (the paper: three or fewer), and keep for each birth the type
-with the highest average weight over its trajectory. Each reflector becomes a wall segment,
+with the highest average weight over its trajectory (a scatterer must beat the reflector by
+``scatterer_weight_ratio``, 1 in the paper). Each reflector becomes a wall segment,
 each scatterer a point. :class:`OnlineMap` applies the same two rules causally, with only the
 steps seen so far, as a live map would.
 """
@@ -18,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from radarmap.filter.config import PhdConfig
 from radarmap.filter.mixture import GaussianMixture
 from radarmap.landmark import LandmarkType
 
@@ -192,13 +194,25 @@ def _birth_tracks(
     return tracks
 
 
-def _choose_type(track: list[tuple[int, LandmarkEstimates, dict[int, int]]]) -> tuple[int, float]:
-    """The type with the highest average weight over the trajectory, and that average."""
+def choose_type(type_weight: np.ndarray, scatterer_weight_ratio: float) -> int:
+    """The type with the highest (summed or average) weight; a scatterer must outweigh the
+    reflector by ``scatterer_weight_ratio``."""
+    scatterer = type_weight[LandmarkType.SCATTERER]
+    reflector = type_weight[LandmarkType.REFLECTOR]
+    if scatterer > scatterer_weight_ratio * reflector:
+        return int(LandmarkType.SCATTERER)
+    return int(LandmarkType.REFLECTOR)
+
+
+def _choose_track_type(
+    track: list[tuple[int, LandmarkEstimates, dict[int, int]]], scatterer_weight_ratio: float
+) -> tuple[int, float]:
+    """The chosen type over the trajectory, and its average weight."""
     totals = np.zeros(len(LandmarkType))
     for _, est, by_type in track:
         for t, r in by_type.items():
             totals[t] += est.weights[r]
-    best = int(np.argmax(totals))
+    best = choose_type(totals, scatterer_weight_ratio)
     return best, float(totals[best] / len(track))
 
 
@@ -217,15 +231,14 @@ def _landmark(birth_id: int, track: list, landmark_type: int, mean_weight: float
     )
 
 
-def postprocess(
-    history: list[LandmarkEstimates], extraction_threshold: float = 0.5, min_track_samples: int = 4
-) -> MapEstimate:
+def postprocess(history: list[LandmarkEstimates], config: PhdConfig | None = None) -> MapEstimate:
     """The paper's post-processing over a whole run (non-causal)."""
+    config = config or PhdConfig()
     landmarks = []
-    for b, track in sorted(_birth_tracks(history, extraction_threshold).items()):
-        if len(track) < min_track_samples:
+    for b, track in sorted(_birth_tracks(history, config.extraction_threshold).items()):
+        if len(track) < config.min_track_samples:
             continue
-        landmark_type, mean_weight = _choose_type(track)
+        landmark_type, mean_weight = _choose_track_type(track, config.scatterer_weight_ratio)
         landmarks.append(_landmark(b, track, landmark_type, mean_weight))
     return MapEstimate([lm for lm in landmarks if len(lm.steps) > 0])
 
@@ -238,9 +251,8 @@ class OnlineMap:
     over those steps.
     """
 
-    def __init__(self, extraction_threshold: float = 0.5, min_track_samples: int = 4) -> None:
-        self.extraction_threshold = extraction_threshold
-        self.min_track_samples = min_track_samples
+    def __init__(self, config: PhdConfig | None = None) -> None:
+        self.config = config or PhdConfig()
         self._samples: dict[int, int] = defaultdict(int)
         self._type_weight: dict[int, np.ndarray] = defaultdict(lambda: np.zeros(len(LandmarkType)))
 
@@ -249,13 +261,13 @@ class OnlineMap:
         rows, mass = _rows_by_birth(est)
         xy, types, births = [], [], []
         for b, by_type in rows.items():
-            if mass[b] < self.extraction_threshold:
+            if mass[b] < self.config.extraction_threshold:
                 continue
             self._samples[b] += 1
             for t, r in by_type.items():
                 self._type_weight[b][t] += est.weights[r]
-            best = int(np.argmax(self._type_weight[b]))
-            if self._samples[b] >= self.min_track_samples and best in by_type:
+            best = choose_type(self._type_weight[b], self.config.scatterer_weight_ratio)
+            if self._samples[b] >= self.config.min_track_samples and best in by_type:
                 xy.append(est.xy[by_type[best]])
                 types.append(best)
                 births.append(b)

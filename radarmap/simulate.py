@@ -53,8 +53,8 @@ def evaluate_run(
 ) -> RunResult:
     """Filter, post-process and score the scans of one run."""
     history = run_filter(scans, config)
-    estimate = postprocess(history, config.extraction_threshold, config.min_track_samples)
-    online = OnlineMap(config.extraction_threshold, config.min_track_samples)
+    estimate = postprocess(history, config)
+    online = OnlineMap(config)
     online_xy = [online.update(est)[0] for est in history]
     truth = [scan.truth.xy for scan in scans]
     post_xy = [estimate.at_step(k)[0] for k in range(len(scans))]

@@ -2,7 +2,6 @@
 
 import json
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -20,19 +19,18 @@ from radarmap.plotting import (
 from radarmap.scenario import Scenario
 from radarmap.simulate import RunResult, monte_carlo, summarize
 
-MATCHED = "matched"
-PAPER = "paper"
+PRESETS = {"paper": PhdConfig.paper, "matched": PhdConfig.matched, "tuned": PhdConfig.tuned}
 
 
-def filter_config(filter_noise: str, base: PhdConfig | None = None) -> PhdConfig:
-    """The filter's parameters: ``paper`` uses the paper's Sigma = diag(0.1, 0.01) on the
-    single-bounce data (as the paper did); ``matched`` uses the data's own noise covariance."""
-    base = base or PhdConfig()
-    if filter_noise == PAPER:
-        return base
-    if filter_noise == MATCHED:
-        return replace(base, measurement_cov=SingleBounceModel().noise_cov)
-    raise ValueError(f"filter_noise: must be '{PAPER}' or '{MATCHED}', got {filter_noise!r}")
+def filter_config(preset: str, **overrides: object) -> PhdConfig:
+    """The filter parameters of a preset (see :class:`PhdConfig`), with overrides.
+
+    ``paper``: the paper's values, which it also ran on the single-bounce data (the default);
+    ``matched``: the same with the data's own noise covariance; ``tuned``: radarmap's settings.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"preset: must be one of {sorted(PRESETS)}, got {preset!r}")
+    return PRESETS[preset](**overrides)
 
 
 def write_estimates(path: Path, results: list[RunResult]) -> None:
@@ -91,7 +89,7 @@ def reproduce_paper(
     step_sizes_m: tuple[float, ...] = (1.0, 0.5, 0.1),
     progress: Callable[[str, int], Callable[[RunResult], None]] | None = None,
 ) -> dict:
-    """The paper's Fig. 3, 4 and 5 on the single-bounce model, for both filter noises.
+    """The paper's Fig. 3, 4 and 5 on the single-bounce model, for every filter preset.
 
     Writes fig3_maps.png, fig4_sampling.png, fig5_per_sample.png, results.json and a Markdown
     table results.md under ``out``.
@@ -101,22 +99,22 @@ def reproduce_paper(
     table: dict = {}
     panels = []
     sweep: dict[str, dict[str, tuple[list, list, list]]] = {"GOSPA": {}, "RMSE [m]": {}}
-    for noise in (PAPER, MATCHED):
-        config = filter_config(noise)
+    for preset in PRESETS:
+        config = filter_config(preset)
         for step_m in step_sizes_m:
-            label = f"{noise} noise, {step_m:g} m"
+            label = f"{preset}, {step_m:g} m"
             on_run = progress(label, runs) if progress else None
             results = monte_carlo(scenario, step_m, runs, seed, model, config, on_run)
-            table[f"{noise}/{step_m:g}"] = {"noise": noise, **summarize(results, step_m)}
+            table[f"{preset}/{step_m:g}"] = {"preset": preset, **summarize(results, step_m)}
             for variant in ("postprocessed", "online"):
                 gospa_runs = mean_ci([np.mean(getattr(r, variant).gospa) for r in results])
                 rmse_runs = mean_ci([getattr(r, variant).rmse_run_m for r in results])
                 for metric, ci in (("GOSPA", gospa_runs), ("RMSE [m]", rmse_runs)):
-                    lines = sweep[metric].setdefault(f"{noise} noise, {variant}", ([], [], []))
+                    lines = sweep[metric].setdefault(f"{preset}, {variant}", ([], [], []))
                     lines[0].append(ci.mean)
                     lines[1].append(ci.low)
                     lines[2].append(ci.high)
-            if noise == PAPER:
+            if preset == "paper":
                 track = np.array([s.ue_xy for s in results[0].scans])
                 panels.append((f"{step_m * 100:g} cm sampling", track, results[0].map))
                 if step_m == min(step_sizes_m):
@@ -131,7 +129,7 @@ def reproduce_paper(
                     save_per_step_figure(
                         out / "fig5_per_sample.png",
                         series,
-                        f"{runs} runs, {step_m * 100:g} cm sampling, paper's filter noise",
+                        f"{runs} runs, {step_m * 100:g} cm sampling, paper's parameters",
                     )
     save_maps_figure(out / "fig3_maps.png", scenario, panels)
     save_sweep_figure(out / "fig4_sampling.png", list(step_sizes_m), sweep)
@@ -144,14 +142,14 @@ def reproduce_paper(
 def results_markdown(doc: dict) -> str:
     """The reproduction table in Markdown."""
     lines = [
-        "| filter noise | step [m] | GOSPA post (95 % CI) | RMSE post [m] (95 % CI) "
+        "| preset | step [m] | GOSPA post (95 % CI) | RMSE post [m] (95 % CI) "
         "| GOSPA online | RMSE online [m] | landmarks | ghosts | walls as scatterers |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for row in doc["table"].values():
         post, online, q = row["postprocessed"], row["online"], row["map_quality_mean"]
         lines.append(
-            f"| {row['noise']} | {row['step_m']:g} "
+            f"| {row['preset']} | {row['step_m']:g} "
             f"| {post['gospa_mean']:.3f} ({post['gospa_ci95'][0]:.3f}-{post['gospa_ci95'][1]:.3f}) "
             f"| {post['rmse_mean_m']:.4f} ({post['rmse_ci95_m'][0]:.4f}-"
             f"{post['rmse_ci95_m'][1]:.4f}) "

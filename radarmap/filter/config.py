@@ -25,6 +25,13 @@ class PhdConfig:
     ``extraction_threshold`` (not in the paper) is the PHD mass a birth's components must carry
     at a step to count as a landmark estimate there (Vo and Ma's 0.5).
     ``min_track_samples``: the paper removes trajectories of three samples or fewer, so 4.
+    ``scatterer_weight_ratio`` (not in the paper): a birth is kept as a scatterer only when the
+    scatterer hypothesis's average weight is this many times the reflector's. The paper's rule
+    is the plain maximum (1.0); a wall approached head-on fits both models equally well, so a
+    ratio above 1 settles such ties on the wall (the paper's misclassification failure mode).
+
+    :meth:`paper` returns these defaults; :meth:`matched` the same with Sigma set to the
+    single-bounce data's noise; :meth:`tuned` radarmap's recommended settings for that data.
     """
 
     measurement_cov: np.ndarray = field(default_factory=lambda: np.diag([0.1, 0.01]))
@@ -38,7 +45,33 @@ class PhdConfig:
     gate_threshold: float = 4.6052
     extraction_threshold: float = 0.5
     min_track_samples: int = 4
+    scatterer_weight_ratio: float = 1.0
     reflector_jacobian: Literal["exact", "paper"] = "exact"
+
+    @classmethod
+    def paper(cls, **overrides: object) -> "PhdConfig":
+        """Every value as the paper gives it (Sec. IV-A.2)."""
+        return cls(**overrides)
+
+    @classmethod
+    def matched(cls, **overrides: object) -> "PhdConfig":
+        """The paper's values with Sigma = diag(0.01 m^2, 0.001 rad^2), the noise of the
+        single-bounce data (Sec. IV-B)."""
+        return cls(**{"measurement_cov": np.diag([0.01, 0.001]), **overrides})
+
+    @classmethod
+    def tuned(cls, **overrides: object) -> "PhdConfig":
+        """radarmap's settings for the single-bounce data: matched Sigma; a 99.9 % gate
+        (T_G = 13.82), since with a matched Sigma the paper's 90 % gate rejects one true
+        detection in ten, and each rejection spawns a birth and breaks a track; Vo and Ma's
+        merging threshold U = 4; and ties between the types settled on the wall (ratio 2)."""
+        settings = {
+            "measurement_cov": np.diag([0.01, 0.001]),
+            "gate_threshold": 13.8155,
+            "merge_threshold": 4.0,
+            "scatterer_weight_ratio": 2.0,
+        }
+        return cls(**{**settings, **overrides})
 
     def __post_init__(self) -> None:
         cov = np.asarray(self.measurement_cov, dtype=np.float64)
@@ -60,6 +93,7 @@ class PhdConfig:
             "merge_threshold": self.merge_threshold,
             "gate_threshold": self.gate_threshold,
             "extraction_threshold": self.extraction_threshold,
+            "scatterer_weight_ratio": self.scatterer_weight_ratio,
         }
         for name, value in positive.items():
             if not (np.isfinite(value) and value > 0.0):
