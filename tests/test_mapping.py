@@ -1,0 +1,87 @@
+"""Landmark extraction and the paper's post-processing."""
+
+import numpy as np
+
+from radarmap.filter import GaussianMixture, PhdConfig
+from radarmap.landmark import LandmarkType
+from radarmap.mapping import OnlineMap, extract_landmarks, postprocess
+
+S, R = int(LandmarkType.SCATTERER), int(LandmarkType.REFLECTOR)
+
+
+def _mixture(rows: list[tuple[int, int, float, float, float]]) -> GaussianMixture:
+    """rows of (birth id, type, weight, x, y)."""
+    n = len(rows)
+    return GaussianMixture(
+        weights=np.array([r[2] for r in rows], dtype=float),
+        means=np.array([[r[3], r[4]] for r in rows], dtype=float).reshape(n, 2),
+        covs=np.tile(np.eye(2) * 0.01, (n, 1, 1)),
+        types=np.array([r[1] for r in rows], dtype=np.int8),
+        birth_ids=np.array([r[0] for r in rows], dtype=np.int64),
+    )
+
+
+def test_extract_groups_by_birth_and_type() -> None:
+    est = extract_landmarks(
+        3, np.zeros(2), _mixture([(1, R, 0.2, 0, 1), (1, R, 0.6, 0, 2), (1, S, 0.1, 5, 5)])
+    )
+    assert est.step == 3
+    rows = {
+        (int(b), int(t)): i for i, (b, t) in enumerate(zip(est.birth_ids, est.types, strict=True))
+    }
+    r = rows[(1, R)]
+    assert est.weights[r] == np.float64(0.8)
+    np.testing.assert_allclose(est.xy[r], [0, 2])  # the heaviest component's mean
+    assert est.weights[rows[(1, S)]] == np.float64(0.1)
+
+
+def _history(per_step: list[list[tuple]], ue: list[tuple[float, float]]) -> list:
+    return [
+        extract_landmarks(k, np.array(u), _mixture(rows))
+        for k, (rows, u) in enumerate(zip(per_step, ue, strict=True))
+    ]
+
+
+def test_short_trajectories_are_dropped_and_type_is_chosen_by_average_weight() -> None:
+    ue = [(float(k), 0.0) for k in range(6)]
+    steps = []
+    for k in range(6):
+        rows = [(0, R, 0.7, float(k), 2.0), (0, S, 0.3, float(k), 2.0)]  # a wall, 6 samples
+        if k < 3:
+            rows.append((1, S, 0.9, 3.0, -2.0))  # 3 samples: dropped
+        steps.append(rows)
+    estimate = postprocess(_history(steps, ue))
+    assert [lm.birth_id for lm in estimate.landmarks] == [0]
+    wall = estimate.landmarks[0]
+    assert wall.type == LandmarkType.REFLECTOR
+    assert np.isclose(wall.mean_weight, 0.7)
+    segment = estimate.walls[0]
+    np.testing.assert_allclose(sorted(segment[[0, 2]]), [0, 5], atol=1e-12)
+    np.testing.assert_allclose(segment[[1, 3]], [2, 2], atol=1e-12)
+    assert len(estimate.at_step(2)[0]) == 1 and len(estimate.at_step(7)[0]) == 0
+
+
+def test_scatterer_weight_ratio_settles_ties_on_the_wall() -> None:
+    ue = [(0.0, float(k)) for k in range(5)]
+    steps = [[(0, S, 0.55, 0.0, 6.0), (0, R, 0.45, 0.0, 6.0)] for _ in range(5)]
+    history = _history(steps, ue)
+    assert postprocess(history).landmarks[0].type == LandmarkType.SCATTERER
+    tuned = postprocess(history, PhdConfig(scatterer_weight_ratio=2.0))
+    assert tuned.landmarks[0].type == LandmarkType.REFLECTOR
+    # head-on: the point does not move, but the wall is perpendicular to the line of sight
+    np.testing.assert_allclose(tuned.walls[0][[1, 3]], [6.0, 6.0])
+
+
+def test_online_map_is_causal_and_waits_for_min_samples() -> None:
+    ue = [(float(k), 0.0) for k in range(6)]
+    steps = [[(0, R, 0.9, float(k), 2.0)] for k in range(6)]
+    online = OnlineMap()
+    shown = [len(online.update(est)[0]) for est in _history(steps, ue)]
+    assert shown == [0, 0, 0, 1, 1, 1]
+
+
+def test_mass_below_extraction_threshold_is_not_a_sample() -> None:
+    ue = [(float(k), 0.0) for k in range(8)]
+    steps = [[(0, R, 0.9 if k % 2 else 0.3, float(k), 2.0)] for k in range(8)]
+    estimate = postprocess(_history(steps, ue))
+    np.testing.assert_array_equal(estimate.landmarks[0].steps, [1, 3, 5, 7])
