@@ -8,9 +8,9 @@ the extraction threshold; its *trajectory* is the list of steps where it is pres
 
 Post-processing (offline, :func:`postprocess`): drop trajectories of fewer than
 ``min_track_samples`` samples (the paper: three or fewer), and keep for each birth the type
-with the highest average weight over its trajectory (a scatterer must beat the reflector by
-``scatterer_weight_ratio``, 1 in the paper). Each reflector becomes a wall segment,
-each scatterer a point. :class:`OnlineMap` applies the same two rules causally, with only the
+with the highest average weight over its trajectory (radarmap adds two optional conditions
+for a scatterer, off in the paper's preset: see :func:`choose_type`). Each reflector becomes a
+wall segment, each scatterer a point. :class:`OnlineMap` applies the same two rules causally, with only the
 steps seen so far, as a live map would.
 """
 
@@ -21,6 +21,7 @@ import numpy as np
 
 from radarmap.filter.config import PhdConfig
 from radarmap.filter.mixture import GaussianMixture
+from radarmap.filter.models import wrap_angle
 from radarmap.landmark import LandmarkType
 
 
@@ -194,25 +195,55 @@ def _birth_tracks(
     return tracks
 
 
-def choose_type(type_weight: np.ndarray, scatterer_weight_ratio: float) -> int:
-    """The type with the highest (summed or average) weight; a scatterer must outweigh the
-    reflector by ``scatterer_weight_ratio``."""
+def choose_type(type_weight: np.ndarray, aspect_spread_rad: float, config: PhdConfig) -> int:
+    """The type with the highest (summed or average) weight, where a scatterer must outweigh
+    the reflector by ``scatterer_weight_ratio`` and must have been seen over an aspect spread of
+    at least ``scatterer_min_aspect_deg`` (a point seen from one direction only is as much a
+    head-on wall as a scatterer: the two models predict the same detections)."""
     scatterer = type_weight[LandmarkType.SCATTERER]
     reflector = type_weight[LandmarkType.REFLECTOR]
-    if scatterer > scatterer_weight_ratio * reflector:
+    seen_around = aspect_spread_rad >= np.deg2rad(config.scatterer_min_aspect_deg)
+    if scatterer > config.scatterer_weight_ratio * reflector and seen_around:
         return int(LandmarkType.SCATTERER)
     return int(LandmarkType.REFLECTOR)
 
 
+class AspectSpread:
+    """The spread of the bearings from which a landmark was seen, accumulated step by step.
+
+    Bearings are measured relative to the first one, so the spread is exact below pi.
+    """
+
+    def __init__(self) -> None:
+        self.reference: float | None = None
+        self.low = self.high = 0.0
+
+    def add(self, landmark_xy: np.ndarray, ue_xy: np.ndarray) -> None:
+        """Add the line of sight from ``ue_xy`` to ``landmark_xy``."""
+        d = landmark_xy - ue_xy
+        bearing = float(np.arctan2(d[1], d[0]))
+        if self.reference is None:
+            self.reference = bearing
+        relative = float(wrap_angle(np.array(bearing - self.reference)))
+        self.low, self.high = min(self.low, relative), max(self.high, relative)
+
+    @property
+    def spread_rad(self) -> float:
+        """max - min of the relative bearings."""
+        return self.high - self.low
+
+
 def _choose_track_type(
-    track: list[tuple[int, LandmarkEstimates, dict[int, int]]], scatterer_weight_ratio: float
+    track: list[tuple[int, LandmarkEstimates, dict[int, int]]], config: PhdConfig
 ) -> tuple[int, float]:
     """The chosen type over the trajectory, and its average weight."""
     totals = np.zeros(len(LandmarkType))
+    aspect = AspectSpread()
     for _, est, by_type in track:
         for t, r in by_type.items():
             totals[t] += est.weights[r]
-    best = choose_type(totals, scatterer_weight_ratio)
+        aspect.add(est.xy[next(iter(by_type.values()))], est.ue_xy)
+    best = choose_type(totals, aspect.spread_rad, config)
     return best, float(totals[best] / len(track))
 
 
@@ -238,7 +269,7 @@ def postprocess(history: list[LandmarkEstimates], config: PhdConfig | None = Non
     for b, track in sorted(_birth_tracks(history, config.extraction_threshold).items()):
         if len(track) < config.min_track_samples:
             continue
-        landmark_type, mean_weight = _choose_track_type(track, config.scatterer_weight_ratio)
+        landmark_type, mean_weight = _choose_track_type(track, config)
         landmarks.append(_landmark(b, track, landmark_type, mean_weight))
     return MapEstimate([lm for lm in landmarks if len(lm.steps) > 0])
 
@@ -255,6 +286,7 @@ class OnlineMap:
         self.config = config or PhdConfig()
         self._samples: dict[int, int] = defaultdict(int)
         self._type_weight: dict[int, np.ndarray] = defaultdict(lambda: np.zeros(len(LandmarkType)))
+        self._aspect: dict[int, AspectSpread] = defaultdict(AspectSpread)
 
     def update(self, est: LandmarkEstimates) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Add one step; return the shown landmarks: positions (L, 2), types (L,), birth ids."""
@@ -266,7 +298,8 @@ class OnlineMap:
             self._samples[b] += 1
             for t, r in by_type.items():
                 self._type_weight[b][t] += est.weights[r]
-            best = choose_type(self._type_weight[b], self.config.scatterer_weight_ratio)
+            self._aspect[b].add(est.xy[next(iter(by_type.values()))], est.ue_xy)
+            best = choose_type(self._type_weight[b], self._aspect[b].spread_rad, self.config)
             if self._samples[b] >= self.config.min_track_samples and best in by_type:
                 xy.append(est.xy[by_type[best]])
                 types.append(best)

@@ -85,3 +85,22 @@ def test_mass_below_extraction_threshold_is_not_a_sample() -> None:
     steps = [[(0, R, 0.9 if k % 2 else 0.3, float(k), 2.0)] for k in range(8)]
     estimate = postprocess(_history(steps, ue))
     np.testing.assert_array_equal(estimate.landmarks[0].steps, [1, 3, 5, 7])
+
+
+def test_a_point_seen_from_one_direction_only_is_taken_for_a_wall() -> None:
+    """Head-on: the bearing never changes, so the min-aspect rule makes it a wall; the same
+    weights seen while passing by (bearing sweeping ~60 degrees) stay a scatterer."""
+    config = PhdConfig(scatterer_min_aspect_deg=10.0)
+    head_on = _history(
+        [[(0, S, 0.9, 0.0, 6.0), (0, R, 0.2, 0.0, 6.0)]] * 5, [(0.0, float(k)) for k in range(5)]
+    )
+    assert postprocess(head_on).landmarks[0].type == LandmarkType.SCATTERER
+    assert postprocess(head_on, config).landmarks[0].type == LandmarkType.REFLECTOR
+    passing = _history(
+        [[(0, S, 0.9, 0.0, 2.0), (0, R, 0.2, 0.0, 2.0)]] * 5,
+        [(float(k) - 2.0, 0.0) for k in range(5)],
+    )
+    assert postprocess(passing, config).landmarks[0].type == LandmarkType.SCATTERER
+    online = OnlineMap(config)
+    types = [online.update(est)[1] for est in passing]
+    assert types[-1].tolist() == [int(LandmarkType.SCATTERER)]

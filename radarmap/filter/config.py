@@ -25,10 +25,12 @@ class PhdConfig:
     ``extraction_threshold`` (not in the paper) is the PHD mass a birth's components must carry
     at a step to count as a landmark estimate there (Vo and Ma's 0.5).
     ``min_track_samples``: the paper removes trajectories of three samples or fewer, so 4.
-    ``scatterer_weight_ratio`` (not in the paper): a birth is kept as a scatterer only when the
-    scatterer hypothesis's average weight is this many times the reflector's. The paper's rule
-    is the plain maximum (1.0); a wall approached head-on fits both models equally well, so a
-    ratio above 1 settles such ties on the wall (the paper's misclassification failure mode).
+    ``scatterer_weight_ratio`` and ``scatterer_min_aspect_deg`` (not in the paper): a birth is
+    kept as a scatterer only when the scatterer hypothesis's average weight is this many times
+    the reflector's, and when the UE saw it over at least this spread of bearings. The paper's
+    rule is the plain maximum (1.0, 0 deg). A wall approached head-on has a fixed incidence
+    point and fits both models equally well; these settle such ties on the wall (the paper's
+    misclassification failure mode).
 
     :meth:`paper` returns these defaults; :meth:`matched` the same with Sigma set to the
     single-bounce data's noise; :meth:`tuned` radarmap's recommended settings for that data.
@@ -46,6 +48,7 @@ class PhdConfig:
     extraction_threshold: float = 0.5
     min_track_samples: int = 4
     scatterer_weight_ratio: float = 1.0
+    scatterer_min_aspect_deg: float = 0.0
     reflector_jacobian: Literal["exact", "paper"] = "exact"
 
     @classmethod
@@ -64,12 +67,14 @@ class PhdConfig:
         """radarmap's settings for the single-bounce data: matched Sigma; a 99.9 % gate
         (T_G = 13.82), since with a matched Sigma the paper's 90 % gate rejects one true
         detection in ten, and each rejection spawns a birth and breaks a track; Vo and Ma's
-        merging threshold U = 4; and ties between the types settled on the wall (ratio 2)."""
+        merging threshold U = 4; and a landmark seen from a single direction (bearing spread
+        under 10 degrees) taken for a wall, since a head-on wall and a point fit alike."""
         settings = {
             "measurement_cov": np.diag([0.01, 0.001]),
             "gate_threshold": 13.8155,
             "merge_threshold": 4.0,
-            "scatterer_weight_ratio": 2.0,
+            "scatterer_weight_ratio": 1.0,
+            "scatterer_min_aspect_deg": 10.0,
         }
         return cls(**{**settings, **overrides})
 
@@ -100,6 +105,10 @@ class PhdConfig:
                 raise ValueError(f"{name}: must be a finite number > 0, got {value}")
         if not (np.isfinite(self.prune_threshold) and self.prune_threshold >= 0.0):
             raise ValueError(f"prune_threshold: must be >= 0, got {self.prune_threshold}")
+        if not (np.isfinite(self.scatterer_min_aspect_deg) and self.scatterer_min_aspect_deg >= 0):
+            raise ValueError(
+                f"scatterer_min_aspect_deg: must be >= 0, got {self.scatterer_min_aspect_deg}"
+            )
         if int(self.max_components) < 1:
             raise ValueError(f"max_components: must be >= 1, got {self.max_components}")
         if int(self.min_track_samples) < 1:
