@@ -10,8 +10,8 @@ Post-processing (offline, :func:`postprocess`): drop trajectories of fewer than
 ``min_track_samples`` samples (the paper: three or fewer), and keep for each birth the type
 with the highest average weight over its trajectory (radarmap adds two optional conditions
 for a scatterer, off in the paper's preset: see :func:`choose_type`). Each reflector becomes a
-wall segment, each scatterer a point. :class:`OnlineMap` applies the same two rules causally, with only the
-steps seen so far, as a live map would.
+wall segment, each scatterer a point. :class:`OnlineMap` applies the same rules causally, with
+only the steps seen so far, as a live map would.
 """
 
 from collections import defaultdict

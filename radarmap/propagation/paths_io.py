@@ -190,7 +190,7 @@ def paths_to_dict(doc: PathsDocument) -> dict[str, Any]:
     }
 
 
-def _open_text(path: Path, mode: str):  # noqa: ANN202 - a text file object
+def _open_text(path: Path, mode: str):
     if path.suffix == ".xz":
         return lzma.open(path, mode + "t", encoding="utf-8")
     if path.suffix == ".gz":
