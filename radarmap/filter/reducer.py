@@ -30,40 +30,63 @@ class MixtureReducer:
         n = len(mixture)
         if n <= 1:
             return mixture
-        order = np.argsort(-mixture.weights, kind="stable")
-        m = mixture.select(order)
-        P_inv = np.linalg.inv(m.covs)
-        diff = m.means[None, :, :] - m.means[:, None, :]  # [j, i] = m_i - m_j
-        dist2 = np.einsum("jia,iab,jib->ji", diff, P_inv, diff)
-        close = (dist2 <= self.merge_threshold) & (m.types[None, :] == m.types[:, None])
-        remaining = np.ones(n, dtype=bool)
-        clusters: list[np.ndarray] = []
-        for j in range(n):
-            if not remaining[j]:
-                continue
-            members = np.flatnonzero(close[j] & remaining)
-            remaining[members] = False
-            clusters.append(members)
-        if len(clusters) == n:
+        m = mixture.select(np.argsort(-mixture.weights, kind="stable"))
+        close = self._close(m)
+        heads = self._heads(close)
+        if len(heads) == n:
             return m
-        return self._combine(m, clusters)
+        # every component joins the first head (in weight order) that reaches it
+        label = np.argmax(close[heads], axis=0)
+        return self._combine(m, label, np.array(heads))
+
+    def _close(self, m: GaussianMixture) -> np.ndarray:
+        """close[j, i]: i is of j's type and (m_i - m_j)^T P_i^-1 (m_i - m_j) <= U."""
+        P = m.covs
+        det = P[:, 0, 0] * P[:, 1, 1] - P[:, 0, 1] * P[:, 1, 0]
+        dx = m.means[None, :, 0] - m.means[:, None, 0]
+        dy = m.means[None, :, 1] - m.means[:, None, 1]
+        dist2 = (
+            P[:, 1, 1] * dx * dx - (P[:, 0, 1] + P[:, 1, 0]) * dx * dy + P[:, 0, 0] * dy * dy
+        ) / det
+        return (dist2 <= self.merge_threshold) & (m.types[None, :] == m.types[:, None])
 
     @staticmethod
-    def _combine(m: GaussianMixture, clusters: list[np.ndarray]) -> GaussianMixture:
-        """Moment-matched merge of each cluster (its first member is the heaviest)."""
-        k = len(clusters)
-        label = np.empty(len(m), dtype=np.int64)
-        for c, members in enumerate(clusters):
-            label[members] = c
-        heads = np.array([members[0] for members in clusters])
+    def _heads(close: np.ndarray) -> list[int]:
+        """The cluster heads: each component not reached by an earlier head, in order.
+
+        The sequential part of the greedy merge, on Python-int bit sets (one per row).
+        """
+        rows = np.packbits(close, axis=1, bitorder="little")
+        reach = [int.from_bytes(row.tobytes(), "little") for row in rows]
+        remaining = (1 << len(reach)) - 1
+        heads = []
+        for j, covered in enumerate(reach):
+            if remaining >> j & 1:
+                heads.append(j)
+                remaining &= ~covered
+        return heads
+
+    @staticmethod
+    def _combine(m: GaussianMixture, label: np.ndarray, heads: np.ndarray) -> GaussianMixture:
+        """Moment-matched merge of each cluster, in head order."""
+        k = len(heads)
         w = np.bincount(label, weights=m.weights, minlength=k)
-        wm = np.zeros((k, 2))
-        np.add.at(wm, label, m.weights[:, None] * m.means)
-        mean = wm / w[:, None]
+        mean = (
+            np.stack(
+                [
+                    np.bincount(label, weights=m.weights * m.means[:, a], minlength=k)
+                    for a in (0, 1)
+                ],
+                axis=1,
+            )
+            / w[:, None]
+        )
         spread = m.means - mean[label]
         outer = m.covs + spread[:, :, None] * spread[:, None, :]
-        cov = np.zeros((k, 2, 2))
-        np.add.at(cov, label, m.weights[:, None, None] * outer)
+        weighted = (m.weights[:, None, None] * outer).reshape(-1, 4)
+        cov = np.stack(
+            [np.bincount(label, weights=weighted[:, e], minlength=k) for e in range(4)], axis=1
+        ).reshape(k, 2, 2)
         return GaussianMixture(
             weights=w,
             means=mean,

@@ -138,10 +138,10 @@ class PhdUpdater:
         )
         weights = numerator / (self.clutter_intensity + numerator.sum(axis=0))
         comp, det = np.nonzero(pairs.in_gate)
+        gain, nu = terms.gain[comp], pairs.innovation[comp, det]
         detected = GaussianMixture(
             weights=weights[comp, det],
-            means=predicted.means[comp]
-            + np.einsum("nab,nb->na", terms.gain[comp], pairs.innovation[comp, det]),
+            means=predicted.means[comp] + (gain @ nu[:, :, None])[:, :, 0],
             covs=terms.posterior_cov[comp],
             types=predicted.types[comp],
             birth_ids=predicted.birth_ids[comp],
