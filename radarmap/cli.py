@@ -9,8 +9,10 @@ from pathlib import Path
 from tqdm import tqdm
 
 from radarmap.filter import PhdConfig
+from radarmap.frontend_cli import register as register_frontend
 from radarmap.measurement import SingleBounceModel
 from radarmap.scenario import ScenarioError, builtin_scenarios, load_scenario
+from radarmap.service_cli import register as register_service
 from radarmap.simulate import RunResult, monte_carlo
 from radarmap.study import PRESETS, filter_config, reproduce_paper, write_simulation
 
@@ -177,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="out/demo", metavar="DIR")
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(func=_cmd_demo)
+    register_frontend(sub)
+    register_service(sub)
     return parser
 
 

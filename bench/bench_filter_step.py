@@ -1,0 +1,206 @@
+"""Throughput of one EK-PHD step: numpy reference vs Warp CPU vs Warp CUDA.
+
+    python bench/bench_filter_step.py --out out/bench              # CPU only (quick sizes)
+    PYTHONPATH=/tmp/site:. python bench/bench_filter_step.py --device cuda:0 --out DIR
+
+Synthetic batches (radarmap.kernels.synthetic.dense_batch): J components per UE near
+landmarks, M detections per UE of which ~80 % come from those landmarks. Every timed step
+starts from the same state (a copy made outside the clock). Times are medians over repeats
+after a warm-up, with wp.synchronize_device before each clock read.
+
+Paths: "numpy" = NumpyBatchStepper.step; "warp-list" = WarpBatchStepper.step (uploads the
+list of FilterState, downloads list[StepResult]); "warp-device" = DeviceMixtureBatch.step
+with inputs already on the device (the throughput path).
+"""
+
+import argparse
+import copy
+import importlib.util
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def _import_kernels():
+    """radarmap.kernels when installed, else the source tree's kernels/ registered as it."""
+    try:
+        import radarmap.kernels.batch  # noqa: F401
+    except ImportError:
+        spec = importlib.util.spec_from_file_location(
+            "radarmap.kernels",
+            REPO / "kernels" / "__init__.py",
+            submodule_search_locations=[str(REPO / "kernels")],
+        )
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["radarmap.kernels"] = module
+        spec.loader.exec_module(module)
+    from radarmap.kernels import batch, synthetic
+
+    return batch, synthetic
+
+
+kb, synthetic = _import_kernels()
+
+import numpy as np  # noqa: E402
+import warp as wp  # noqa: E402
+
+from radarmap.filter.phd import NumpyBatchStepper  # noqa: E402
+
+H100_BANDWIDTH = 3.35e12  # bytes/s, H100 SXM HBM3
+COMPONENT_BYTES = 8 + 16 + 32 + 4 + 8  # weight, mean, cov, type (int32), birth id
+UE_STATE_BYTES = 16 + 4 + 8 + 8  # ue_prev, has_prev, next_birth_id, steps
+
+
+def median_time(fn, setup, repeats: int, device: str | None) -> float:
+    """Median seconds of fn(setup()) over repeats, after one warm-up."""
+    fn(setup())
+    times = []
+    for _ in range(repeats):
+        arg = setup()
+        if device:
+            wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        fn(arg)
+        if device:
+            wp.synchronize_device(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def step_bytes(batch, out_batch, n_det: int) -> int:
+    """Bytes one step must move: every input read once, every output written once.
+
+    In: components (68 B each), comp offsets, per-UE state (36 B), UE positions (16 B),
+    detection offsets, detections (16 B). Out: new components (68 B), new offsets, per-UE
+    state, per-detection gated flags (4 B), per-UE posterior and birth counts (4 + 4 B).
+    Intermediates (pairs, candidates) are not counted: a fused kernel need not store them.
+    """
+    B = batch.num_ues
+    n_in = batch.mixtures.weights.shape[0]
+    n_out = out_batch.mixtures.weights.shape[0]
+    read = n_in * COMPONENT_BYTES + 4 * (B + 1) + B * (UE_STATE_BYTES + 16) + 4 * (B + 1)
+    read += 16 * n_det
+    write = n_out * COMPONENT_BYTES + 4 * (B + 1) + B * (UE_STATE_BYTES + 8) + 4 * n_det
+    return read + write
+
+
+def bench_case(B: int, J: int, M: int, devices: list[str], repeats: int, numpy_max: int) -> dict:
+    states, ue, dets = synthetic.dense_batch(B, J, M, seed=B + 7 * J + 13 * M)
+    row: dict = {"B": B, "J": J, "M": M}
+    # numpy: a subset of at most numpy_max UEs, scaled to B
+    sub = min(B, numpy_max)
+    stepper = NumpyBatchStepper()
+    t = median_time(
+        lambda s: stepper.step(s, ue[:sub], dets[:sub]),
+        lambda: copy.deepcopy(states[:sub]),
+        repeats,
+        None,
+    )
+    row["numpy"] = {"step_s": t * B / sub, "timed_ues": sub}
+    det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
+    flat = np.concatenate(dets)
+    for device in devices:
+        ws = kb.WarpBatchStepper(device=device)
+        if B <= 10_000:
+            t = median_time(
+                lambda s, ws=ws: ws.step(s, ue, dets),
+                lambda: copy.deepcopy(states),
+                max(1, repeats // 2) if B >= 10_000 else repeats,
+                device,
+            )
+            row[f"warp-list:{device}"] = {"step_s": t}
+        batch0 = kb.DeviceMixtureBatch.from_states(states, device=device)
+        ue_d = wp.array(ue, dtype=wp.vec2d, device=device)
+        off_d = wp.array(det_off, dtype=wp.int32, device=device)
+        z_d = wp.array(flat, dtype=wp.vec2d, device=device)
+        t = median_time(lambda b, a=(ue_d, off_d, z_d): b.step(*a), batch0.copy, repeats, device)
+        after = batch0.copy()
+        after.step(ue_d, off_d, z_d)
+        nbytes = step_bytes(batch0, after, len(flat))
+        row[f"warp-device:{device}"] = {
+            "step_s": t,
+            "bytes": nbytes,
+            "h100_floor_s": nbytes / H100_BANDWIDTH,
+            "components_out": after.mixtures.weights.shape[0],
+        }
+    return row
+
+
+def host_overhead(device: str, repeats: int) -> float:
+    """Step time of one UE with one component and one detection: launch and sync overhead."""
+    states, ue, dets = synthetic.dense_batch(1, 1, 1, seed=3)
+    batch0 = kb.DeviceMixtureBatch.from_states(states, device=device)
+    off = np.array([0, 1], dtype=np.int32)
+    z = np.concatenate(dets)
+    return median_time(lambda b: b.step(ue, off, z), batch0.copy, repeats, device)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", action="append", default=None,
+                        help="extra Warp device(s), e.g. cuda:0 (cpu is always run)")  # fmt: skip
+    parser.add_argument("--out", type=Path, default=REPO / "out" / "bench")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--numpy-max", type=int, default=300,
+                        help="numpy times at most this many UEs, scaled to B")  # fmt: skip
+    parser.add_argument("--cpu-max-batch", type=int, default=10_000,
+                        help="largest batch also timed on the Warp CPU device")  # fmt: skip
+    args = parser.parse_args()
+    kb.init_warp()
+    extra = [d for d in (args.device or []) if d != "cpu"]
+    rows = []
+    cases = [(1, 50, 30), (100, 50, 30), (10_000, 50, 30)]
+    sweep = [(100, J, 30) for J in (10, 200)] + [(100, 50, M) for M in (10, 100)]
+    for B, J, M in cases + sweep:
+        devices = (["cpu"] if B <= args.cpu_max_batch else []) + extra
+        reps = 3 if B >= 10_000 else args.repeats
+        row = bench_case(B, J, M, devices, reps, args.numpy_max)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    overhead = {d: host_overhead(d, 20) for d in ["cpu", *extra]}
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    result = {
+        "warp": wp.__version__,
+        "devices": {d: str(wp.get_device(d).name) for d in ["cpu", *extra]},
+        "rows": rows,
+        "host_overhead_s": overhead,
+    }
+    (args.out / "bench_filter_step.json").write_text(json.dumps(result, indent=2))
+
+    print("\nUE-steps/s (time per step), J components and M detections per UE")
+    paths = ["numpy", "warp-list:cpu", "warp-device:cpu"]
+    for d in extra:
+        paths += [f"warp-list:{d}", f"warp-device:{d}"]
+    print(f"{'B':>6} {'J':>4} {'M':>4} " + " ".join(f"{p:>24}" for p in paths))
+    for row in rows:
+        cells = []
+        for p in paths:
+            if p in row:
+                t = row[p]["step_s"]
+                cells.append(f"{row['B'] / t:>11.3g} ({t * 1e3:>8.3f} ms)")
+            else:
+                cells.append(f"{'-':>24}")
+        print(f"{row['B']:>6} {row['J']:>4} {row['M']:>4} " + " ".join(cells))
+    for d in extra:
+        print(f"\n{d}: measured vs H100 bandwidth floor (3.35 TB/s)")
+        for row in rows:
+            r = row.get(f"warp-device:{d}")
+            if r:
+                print(
+                    f"B={row['B']:>6} J={row['J']:>4} M={row['M']:>4}: {r['bytes'] / 1e6:8.2f} MB,"
+                    f" floor {r['h100_floor_s'] * 1e6:8.1f} us, measured {r['step_s'] * 1e6:9.1f}"
+                    f" us ({r['step_s'] / r['h100_floor_s']:6.1f}x floor)"
+                )
+    print("\nhost overhead (B=1, J=1, M=1 device step):",
+          ", ".join(f"{d}: {t * 1e6:.0f} us" for d, t in overhead.items()))  # fmt: skip
+    print(f"numpy rows for B > {args.numpy_max} time {args.numpy_max} UEs and scale linearly")
+
+
+if __name__ == "__main__":
+    main()

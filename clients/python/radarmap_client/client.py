@@ -1,0 +1,191 @@
+"""A small typed gRPC client of radarmap.v1.MappingService."""
+
+from __future__ import annotations
+
+import random
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from typing import TypeVar
+
+import grpc
+
+from radarmap_client.v1 import mapping_service_pb2 as pb
+from radarmap_client.v1 import mapping_service_pb2_grpc as pb_grpc
+from radarmap_client.v1 import types_pb2
+
+T = TypeVar("T")
+
+__all__ = ["RadarmapClient", "RetryPolicy"]
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    """Retries on UNAVAILABLE: ``attempts`` tries in all, exponential backoff with jitter."""
+
+    attempts: int = 5
+    initial_backoff_s: float = 0.05
+    max_backoff_s: float = 2.0
+    multiplier: float = 2.0
+
+    def delays(self) -> Iterator[float]:
+        """The sleeps between attempts (attempts - 1 of them)."""
+        delay = self.initial_backoff_s
+        for _ in range(self.attempts - 1):
+            yield random.uniform(0.5, 1.0) * delay
+            delay = min(delay * self.multiplier, self.max_backoff_s)
+
+
+class RadarmapClient:
+    """Blocking client of the mapping service.
+
+    Every call has a deadline (``timeout_s``, overridable per call) and is retried on
+    UNAVAILABLE per ``retry``. Pushing is safe to retry: the service acknowledges a repeated
+    seq as a duplicate and does not apply it twice. Use as a context manager, or call close().
+    """
+
+    def __init__(
+        self,
+        target: str = "127.0.0.1:50051",
+        *,
+        timeout_s: float = 10.0,
+        retry: RetryPolicy | None = None,
+        channel: grpc.Channel | None = None,
+        options: list[tuple[str, object]] | None = None,
+    ) -> None:
+        self.target = target
+        self.timeout_s = timeout_s
+        self.retry = retry or RetryPolicy()
+        self._channel = channel or grpc.insecure_channel(target, options=options or [])
+        self.stub = pb_grpc.MappingServiceStub(self._channel)
+
+    def __enter__(self) -> RadarmapClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the channel."""
+        self._channel.close()
+
+    def _call(self, fn: Callable[..., T], request: object, timeout_s: float | None) -> T:
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        delays = self.retry.delays()
+        while True:
+            try:
+                return fn(request, timeout=timeout)
+            except grpc.RpcError as exc:
+                if exc.code() != grpc.StatusCode.UNAVAILABLE:
+                    raise
+                delay = next(delays, None)
+                if delay is None:
+                    raise
+                time.sleep(delay)
+
+    def wait_ready(self, timeout_s: float = 10.0) -> None:
+        """Block until the channel is connected (raises grpc.FutureTimeoutError)."""
+        grpc.channel_ready_future(self._channel).result(timeout=timeout_s)
+
+    def create_device(
+        self,
+        device_id: str,
+        config: types_pb2.FilterConfig | None = None,
+        *,
+        replace: bool = False,
+        timeout_s: float | None = None,
+    ) -> pb.CreateDeviceResponse:
+        """Create a device (``replace`` discards an existing one's state)."""
+        request = pb.CreateDeviceRequest(device_id=device_id, config=config, replace=replace)
+        return self._call(self.stub.CreateDevice, request, timeout_s)
+
+    def push(
+        self,
+        batch: types_pb2.DetectionBatch,
+        *,
+        wait_for_step: bool = False,
+        timeout_s: float | None = None,
+    ) -> pb.PushBatchResponse:
+        """Push one batch; answers on acceptance (or after its step with ``wait_for_step``)."""
+        request = pb.PushBatchRequest(batch=batch, wait_for_step=wait_for_step)
+        return self._call(self.stub.PushBatch, request, timeout_s)
+
+    def stream(
+        self,
+        batches: Iterable[types_pb2.DetectionBatch],
+        *,
+        per_message: int = 64,
+        timeout_s: float | None = None,
+    ) -> pb.StreamBatchesResponse:
+        """Send batches over one client stream, ``per_message`` batches per stream message.
+
+        Retried on UNAVAILABLE only when ``batches`` is a list or tuple (re-sent whole: the
+        service skips the seqs it already has as duplicates).
+        """
+        if per_message < 1:
+            raise ValueError("per_message: must be >= 1")
+
+        def messages(items: Iterable[types_pb2.DetectionBatch]) -> Iterator[object]:
+            chunk: list[types_pb2.DetectionBatch] = []
+            for b in items:
+                chunk.append(b)
+                if len(chunk) >= per_message:
+                    yield pb.StreamBatchesRequest(batches=chunk)
+                    chunk = []
+            if chunk:
+                yield pb.StreamBatchesRequest(batches=chunk)
+
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        if not isinstance(batches, (list, tuple)):
+            return self.stub.StreamBatches(messages(batches), timeout=timeout)
+        return self._call(
+            lambda items, timeout: self.stub.StreamBatches(messages(items), timeout=timeout),
+            batches,
+            timeout_s,
+        )
+
+    def get_map(
+        self,
+        device_id: str,
+        *,
+        view: int = types_pb2.MAP_VIEW_FULL,
+        timeout_s: float | None = None,
+    ) -> types_pb2.DeviceMap:
+        """The device's current map (NOT_FOUND for an unknown device)."""
+        request = pb.GetMapRequest(device_id=device_id, view=view)
+        return self._call(self.stub.GetMap, request, timeout_s).map
+
+    def watch_map(
+        self,
+        device_id: str,
+        *,
+        view: int = types_pb2.MAP_VIEW_ONLINE,
+        timeout_s: float | None = None,
+    ) -> Iterator[types_pb2.DeviceMap]:
+        """The current map, then every (coalesced) update; cancel by closing the iterator.
+
+        ``timeout_s`` is the deadline of the whole watch (default: none).
+        """
+        call = self.stub.WatchMap(
+            pb.WatchMapRequest(device_id=device_id, view=view), timeout=timeout_s
+        )
+        try:
+            for response in call:
+                yield response.map
+        finally:
+            call.cancel()
+
+    def list_devices(self, *, timeout_s: float | None = None) -> pb.ListDevicesResponse:
+        """Every device with its counters, and the service counters."""
+        return self._call(self.stub.ListDevices, pb.ListDevicesRequest(), timeout_s)
+
+    def delete_device(
+        self, device_id: str, *, timeout_s: float | None = None
+    ) -> pb.DeleteDeviceResponse:
+        """Delete a device (NOT_FOUND for an unknown device)."""
+        request = pb.DeleteDeviceRequest(device_id=device_id)
+        return self._call(self.stub.DeleteDevice, request, timeout_s)
+
+    def stats(self, *, timeout_s: float | None = None) -> types_pb2.ServiceStats:
+        """The service counters."""
+        return self._call(self.stub.GetServiceStats, pb.GetServiceStatsRequest(), timeout_s).stats

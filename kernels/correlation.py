@@ -1,0 +1,124 @@
+"""Warp kernels of the per-beam OFDM correlation (the design card's first kernel).
+
+Two launches per sweep, float32 (``wp.vec2f`` complex) or float64 (``wp.vec2d``):
+
+1. ``channel_estimate`` over ``(B, N)`` threads:
+   ``Hhat[b, n] = (1/M) sum_m y[b, m, n] conj(x[b, m, n]) / |x[b, m, n]|^2``
+   (thread ``(b, n)`` reads ``y[b, :, n]``: consecutive threads read consecutive samples).
+2. ``range_profile`` over ``(B, K)`` threads, a direct DFT restricted to the ``K`` bins in range:
+   ``r[b, k] = sum_n w_n Hhat[b, n] T[(n k) mod P N] / sum_n w_n`` with the twiddle table
+   ``T[j] = e^{+j 2 pi j / (P N)}`` (exact integer indexing, no phase drift).
+
+Cost of a full sweep (B = 180, M = 14, N = 3168, K = 107): launch 1 reads ``y`` and ``x``
+(2 x 63.9 MB complex64) and writes 4.6 MB; launch 2 does ``B K N`` = 61 M complex MACs on
+``Hhat`` (cache resident). The numpy twin is :func:`radarmap.radar.correlation.correlate_numpy`.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import warp as wp
+
+__all__ = ["correlate_warp", "correlation_kernels"]
+
+
+@functools.cache
+def correlation_kernels(double: bool) -> tuple[wp.Kernel, wp.Kernel]:
+    """The two kernels for float64 (``double``) or float32 complex ``vec2`` data."""
+    vec = wp.vec2d if double else wp.vec2f
+    real = wp.float64 if double else wp.float32
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def channel_estimate(
+        y: wp.array3d(dtype=vec), x: wp.array3d(dtype=vec), h: wp.array2d(dtype=vec)
+    ):
+        b, n = wp.tid()
+        m_count = y.shape[1]
+        acc_re = real(0.0)
+        acc_im = real(0.0)
+        for m in range(m_count):
+            yv = y[b, m, n]
+            xv = x[b, m, n]
+            inv = real(1.0) / (xv[0] * xv[0] + xv[1] * xv[1])
+            acc_re += (yv[0] * xv[0] + yv[1] * xv[1]) * inv
+            acc_im += (yv[1] * xv[0] - yv[0] * xv[1]) * inv
+        scale = real(1.0) / real(m_count)
+        h[b, n] = vec(acc_re * scale, acc_im * scale)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def range_profile(
+        h: wp.array2d(dtype=vec),
+        w: wp.array1d(dtype=real),
+        twiddle: wp.array1d(dtype=vec),
+        inv_wsum: real,
+        r: wp.array2d(dtype=vec),
+    ):
+        b, k = wp.tid()
+        n_sub = h.shape[1]
+        n_fft = twiddle.shape[0]
+        acc_re = real(0.0)
+        acc_im = real(0.0)
+        idx = wp.int32(0)
+        for n in range(n_sub):
+            hv = h[b, n] * w[n]
+            t = twiddle[idx]
+            acc_re += hv[0] * t[0] - hv[1] * t[1]
+            acc_im += hv[0] * t[1] + hv[1] * t[0]
+            idx += k
+            if idx >= n_fft:
+                idx -= n_fft
+        r[b, k] = vec(acc_re * inv_wsum, acc_im * inv_wsum)
+
+    return channel_estimate, range_profile
+
+
+def _as_vec2(a: np.ndarray, real: type, device: str) -> wp.array:
+    a = np.ascontiguousarray(a)
+    view = a.view(real).reshape(*a.shape, 2)
+    vec = wp.vec2d if real == np.float64 else wp.vec2f
+    return wp.array(view, dtype=vec, device=device, copy=device != "cpu")
+
+
+def correlate_warp(
+    y: np.ndarray | wp.array,
+    x: np.ndarray | wp.array,
+    weights: np.ndarray,
+    n_fft: int,
+    n_bins: int,
+    device: str = "cpu",
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(Hhat (B, N), r (B, K))`` of a sweep; ``y``, ``x`` ``(B, M, N)`` complex64/complex128.
+
+    numpy inputs are copied to ``device`` (on the CPU device the arrays are wrapped, not
+    copied, when already contiguous); the results come back as numpy complex arrays.
+    """
+    double = (
+        np.asarray(y[:1, :1, :1]).dtype == np.complex128
+        if isinstance(y, np.ndarray)
+        else (y.dtype == wp.vec2d)
+    )
+    real = np.float64 if double else np.float32
+    y_wp = y if isinstance(y, wp.array) else _as_vec2(y, real, device)
+    x_wp = x if isinstance(x, wp.array) else _as_vec2(x, real, device)
+    n_beams, _, n_sub = y_wp.shape
+    est_k, prof_k = correlation_kernels(double)
+    vec = wp.vec2d if double else wp.vec2f
+    h = wp.empty((n_beams, n_sub), dtype=vec, device=device)
+    r = wp.empty((n_beams, n_bins), dtype=vec, device=device)
+    w = np.asarray(weights, dtype=real)
+    tw = np.exp(2j * np.pi * np.arange(n_fft) / n_fft).astype(
+        np.complex128 if double else np.complex64
+    )
+    w_wp = wp.array(w, dtype=wp.float64 if double else wp.float32, device=device)
+    tw_wp = _as_vec2(tw, real, device)
+    wp.launch(est_k, dim=(n_beams, n_sub), inputs=[y_wp, x_wp, h], device=device)
+    wp.launch(
+        prof_k,
+        dim=(n_beams, n_bins),
+        inputs=[h, w_wp, tw_wp, real(1.0 / np.sum(w)), r],
+        device=device,
+    )
+    cplx = np.complex128 if double else np.complex64
+    return h.numpy().view(cplx)[..., 0], r.numpy().view(cplx)[..., 0]

@@ -1,0 +1,548 @@
+# ruff: noqa: UP018, RUF046  (Warp needs int(0) to declare a variable mutated in a dynamic loop)
+"""Warp kernels of one EK-PHD step over a ragged batch of UEs (float64).
+
+Layout: UE b owns components ``comp_off[b]:comp_off[b+1]``, detections
+``det_off[b]:det_off[b+1]`` and pairs ``pair_off[b]:pair_off[b+1]`` with
+pair_off = prefix sum of J_b M_b; pair p of UE b is (i, j) = divmod(p, M_b) (row-major, as
+numpy's (J, M) matrices). A thread finds its UE by a binary search of the offsets.
+
+Each kernel's numpy twin is named in its docstring; the kernels follow the twins' operation
+order so that results agree to rounding.
+"""
+
+import math
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+REFLECTOR = wp.constant(1)  # radarmap.landmark.LandmarkType.REFLECTOR
+PI = wp.constant(wp.float64(math.pi))
+TWO_PI = wp.constant(wp.float64(2.0 * math.pi))
+MIN_RANGE = wp.constant(wp.float64(1e-6))  # radarmap.filter.models._MIN_RANGE_M
+
+f64 = wp.float64
+i32 = wp.int32
+i64 = wp.int64
+vec2d = wp.vec2d
+mat22d = wp.mat22d
+
+
+@wp.func
+def owner(offsets: wp.array(dtype=i32), k: int) -> int:
+    """The UE b with offsets[b] <= k < offsets[b+1]."""
+    return wp.lower_bound(offsets, k + 1) - 1
+
+
+@wp.func
+def wrap_angle(a: f64) -> f64:
+    """models.wrap_angle: numpy's mod(a + pi, 2 pi) - pi, with -pi mapped to pi."""
+    r = wp.mod(a + PI, TWO_PI)  # fmod: sign of the dividend
+    if r < f64(0.0):
+        r = r + TWO_PI
+    if r == f64(0.0):
+        r = f64(0.0)
+    w = r - PI
+    if w == -PI:
+        w = PI
+    return w
+
+
+@wp.func
+def inverse22(A: mat22d) -> mat22d:
+    """The closed-form inverse of a 2x2 matrix."""
+    det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+    return mat22d(A[1, 1] / det, -A[0, 1] / det, -A[1, 0] / det, A[0, 0] / det)
+
+
+@wp.kernel
+def predict_terms_kernel(
+    comp_off: wp.array(dtype=i32),
+    weights: wp.array(dtype=f64),
+    means: wp.array(dtype=vec2d),
+    covs: wp.array(dtype=mat22d),
+    types: wp.array(dtype=i32),
+    ue_prev: wp.array(dtype=vec2d),
+    has_prev: wp.array(dtype=i32),
+    ue: wp.array(dtype=vec2d),
+    noise: mat22d,
+    survival: f64,
+    exact: i32,
+    w_pred: wp.array(dtype=f64),
+    m_pred: wp.array(dtype=vec2d),
+    P_pred: wp.array(dtype=mat22d),
+    h_out: wp.array(dtype=vec2d),
+    S_out: wp.array(dtype=mat22d),
+    S_inv_out: wp.array(dtype=mat22d),
+    K_out: wp.array(dtype=mat22d),
+    P_post_out: wp.array(dtype=mat22d),
+    log_norm_out: wp.array(dtype=f64),
+):
+    """Prediction (predictor.py) and per-component update terms (updater.component_terms).
+
+    Reflector: u_check = d / r, u = [-u_check_y, u_check_x], v = ue - ue_prev, t = v^T u,
+    f(m) = m + t u, F = I - (t / r) u_check u^T [- (v^T u_check / r) u u^T if exact];
+    P = F P F^T; w = P_S w. Scatterer: m and P unchanged.
+    Terms at the new UE: h = [r, atan2(dy, dx)], H = [[dx/r, dy/r], [-dy/r^2, dx/r^2]],
+    S = H P H^T + Sigma, K = P H^T S^-1, P_post = sym(P - K S K^T),
+    log_norm = -log(2 pi sqrt(det S)).
+    """
+    k = wp.tid()
+    b = owner(comp_off, k)
+    now = ue[b]
+    prev = now
+    if has_prev[b] != 0:
+        prev = ue_prev[b]
+    m = means[k]
+    P = covs[k]
+    if types[k] == REFLECTOR:
+        dx = m[0] - prev[0]
+        dy = m[1] - prev[1]
+        r = wp.max(wp.sqrt(dx * dx + dy * dy), MIN_RANGE)
+        c0 = dx / r
+        c1 = dy / r
+        u0 = -c1
+        u1 = c0
+        v0 = now[0] - prev[0]
+        v1 = now[1] - prev[1]
+        t = u0 * v0 + u1 * v1
+        m = vec2d(m[0] + t * u0, m[1] + t * u1)
+        a = t / r
+        F = mat22d(
+            f64(1.0) - a * (c0 * u0), f64(0.0) - a * (c0 * u1),
+            f64(0.0) - a * (c1 * u0), f64(1.0) - a * (c1 * u1),
+        )  # fmt: skip
+        if exact != 0:
+            e = (c0 * v0 + c1 * v1) / r
+            F = mat22d(
+                F[0, 0] - e * (u0 * u0), F[0, 1] - e * (u0 * u1),
+                F[1, 0] - e * (u1 * u0), F[1, 1] - e * (u1 * u1),
+            )  # fmt: skip
+        P = (F @ P) @ wp.transpose(F)
+    w_pred[k] = survival * weights[k]
+    m_pred[k] = m
+    P_pred[k] = P
+
+    dx = m[0] - now[0]
+    dy = m[1] - now[1]
+    r2 = wp.max(dx * dx + dy * dy, MIN_RANGE * MIN_RANGE)
+    r = wp.sqrt(r2)
+    h_out[k] = vec2d(r, wp.atan2(dy, dx))
+    H = mat22d(dx / r, dy / r, -dy / r2, dx / r2)
+    PHt = P @ wp.transpose(H)
+    S = H @ PHt + noise
+    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+    S_inv = mat22d(S[1, 1] / det, -S[0, 1] / det, -S[1, 0] / det, S[0, 0] / det)
+    K = PHt @ S_inv
+    P_post = P - (K @ S) @ wp.transpose(K)
+    S_out[k] = S
+    S_inv_out[k] = S_inv
+    K_out[k] = K
+    P_post_out[k] = f64(0.5) * (P_post + wp.transpose(P_post))
+    log_norm_out[k] = -wp.log(f64(2.0) * PI * wp.sqrt(det))
+
+
+@wp.kernel
+def pair_kernel(
+    pair_off: wp.array(dtype=i32),
+    comp_off: wp.array(dtype=i32),
+    det_off: wp.array(dtype=i32),
+    w_pred: wp.array(dtype=f64),
+    h: wp.array(dtype=vec2d),
+    S_inv: wp.array(dtype=mat22d),
+    log_norm: wp.array(dtype=f64),
+    detections: wp.array(dtype=vec2d),
+    gate_threshold: f64,
+    detection_probability: f64,
+    nu_out: wp.array(dtype=vec2d),
+    d2_out: wp.array(dtype=f64),
+    gate_out: wp.array(dtype=i32),
+    q_out: wp.array(dtype=f64),
+    numer_out: wp.array(dtype=f64),
+):
+    """updater.pair_likelihoods for one (i, j), plus the numerator of eq. (8).
+
+    nu = [z_d - h_d, wrap(z_theta - h_theta)], d2 = nu^T S_i^-1 nu, gate = d2 <= T_G,
+    q = exp(log_norm_i - d2 / 2), numer = P_D w_i q inside the gate, else 0.
+    """
+    t = wp.tid()
+    b = owner(pair_off, t)
+    p = t - pair_off[b]
+    n_det = det_off[b + 1] - det_off[b]
+    i = comp_off[b] + p // n_det
+    j = det_off[b] + p % n_det
+    z = detections[j]
+    hz = h[i]
+    nu0 = z[0] - hz[0]
+    nu1 = wrap_angle(z[1] - hz[1])
+    Si = S_inv[i]
+    d2 = Si[0, 0] * (nu0 * nu0) + (Si[0, 1] + Si[1, 0]) * nu0 * nu1 + Si[1, 1] * (nu1 * nu1)
+    q = wp.exp(log_norm[i] - f64(0.5) * d2)
+    nu_out[t] = vec2d(nu0, nu1)
+    d2_out[t] = d2
+    q_out[t] = q
+    if d2 <= gate_threshold:
+        gate_out[t] = 1
+        numer_out[t] = detection_probability * w_pred[i] * q
+    else:
+        gate_out[t] = 0
+        numer_out[t] = f64(0.0)
+
+
+@wp.kernel
+def detection_norm_kernel(
+    det_off: wp.array(dtype=i32),
+    comp_off: wp.array(dtype=i32),
+    pair_off: wp.array(dtype=i32),
+    numer: wp.array(dtype=f64),
+    gate: wp.array(dtype=i32),
+    clutter: f64,
+    denom_out: wp.array(dtype=f64),
+    gated_out: wp.array(dtype=i32),
+):
+    """Per detection j: lambda_c + sum_i numer_ij (i in order) and whether any i gated j."""
+    j = wp.tid()
+    b = owner(det_off, j)
+    n_det = det_off[b + 1] - det_off[b]
+    t = pair_off[b] + (j - det_off[b])
+    s = f64(0.0)
+    g = int(0)
+    for _i in range(comp_off[b + 1] - comp_off[b]):
+        s = s + numer[t]
+        g = g | gate[t]
+        t = t + n_det
+    denom_out[j] = clutter + s
+    gated_out[j] = g
+
+
+@wp.kernel
+def candidate_offsets_kernel(
+    comp_off: wp.array(dtype=i32),
+    pair_off: wp.array(dtype=i32),
+    gate_scan: wp.array(dtype=i32),
+    cand_off: wp.array(dtype=i32),
+):
+    """cand_off[b] = comp_off[b] + (gated pairs of UEs before b); one entry per b in 0..B."""
+    b = wp.tid()
+    cand_off[b] = comp_off[b] + gate_scan[pair_off[b]]
+
+
+@wp.kernel
+def missed_kernel(
+    comp_off: wp.array(dtype=i32),
+    cand_off: wp.array(dtype=i32),
+    w_pred: wp.array(dtype=f64),
+    m_pred: wp.array(dtype=vec2d),
+    P_pred: wp.array(dtype=mat22d),
+    types: wp.array(dtype=i32),
+    birth_ids: wp.array(dtype=i64),
+    miss: f64,
+    cw: wp.array(dtype=f64),
+    cm: wp.array(dtype=vec2d),
+    cP: wp.array(dtype=mat22d),
+    ctype: wp.array(dtype=i32),
+    cbid: wp.array(dtype=i64),
+):
+    """The missed-detection copy (1 - P_D) w_i of component i, first in its UE's posterior."""
+    k = wp.tid()
+    b = owner(comp_off, k)
+    pos = cand_off[b] + (k - comp_off[b])
+    cw[pos] = miss * w_pred[k]
+    cm[pos] = m_pred[k]
+    cP[pos] = P_pred[k]
+    ctype[pos] = types[k]
+    cbid[pos] = birth_ids[k]
+
+
+@wp.kernel
+def detected_kernel(
+    pair_off: wp.array(dtype=i32),
+    comp_off: wp.array(dtype=i32),
+    det_off: wp.array(dtype=i32),
+    cand_off: wp.array(dtype=i32),
+    gate: wp.array(dtype=i32),
+    gate_scan: wp.array(dtype=i32),
+    numer: wp.array(dtype=f64),
+    denom: wp.array(dtype=f64),
+    nu: wp.array(dtype=vec2d),
+    m_pred: wp.array(dtype=vec2d),
+    K: wp.array(dtype=mat22d),
+    P_post: wp.array(dtype=mat22d),
+    types: wp.array(dtype=i32),
+    birth_ids: wp.array(dtype=i64),
+    cw: wp.array(dtype=f64),
+    cm: wp.array(dtype=vec2d),
+    cP: wp.array(dtype=mat22d),
+    ctype: wp.array(dtype=i32),
+    cbid: wp.array(dtype=i64),
+):
+    """The EKF posterior of a gated pair (i, j), after the missed copies, row-major.
+
+    w = numer_ij / denom_j, m = m_i + K_i nu_ij, P = P_post_i.
+    """
+    t = wp.tid()
+    if gate[t] == 0:
+        return
+    b = owner(pair_off, t)
+    p = t - pair_off[b]
+    n_det = det_off[b + 1] - det_off[b]
+    i = comp_off[b] + p // n_det
+    j = det_off[b] + p % n_det
+    pos = cand_off[b] + (comp_off[b + 1] - comp_off[b]) + (gate_scan[t] - gate_scan[pair_off[b]])
+    Ki = K[i]
+    n = nu[t]
+    mi = m_pred[i]
+    cw[pos] = numer[t] / denom[j]
+    cm[pos] = vec2d(
+        mi[0] + (Ki[0, 0] * n[0] + Ki[0, 1] * n[1]), mi[1] + (Ki[1, 0] * n[0] + Ki[1, 1] * n[1])
+    )
+    cP[pos] = P_post[i]
+    ctype[pos] = types[i]
+    cbid[pos] = birth_ids[i]
+
+
+@wp.kernel
+def inverse_kernel(covs: wp.array(dtype=mat22d), inv_out: wp.array(dtype=mat22d)):
+    """P^-1 of every component (the merge distance uses the candidate's P_i^-1)."""
+    k = wp.tid()
+    inv_out[k] = inverse22(covs[k])
+
+
+@wp.kernel
+def reduce_kernel(
+    cand_off: wp.array(dtype=i32),
+    cw: wp.array(dtype=f64),
+    cm: wp.array(dtype=vec2d),
+    cP: wp.array(dtype=mat22d),
+    cP_inv: wp.array(dtype=mat22d),
+    ctype: wp.array(dtype=i32),
+    cbid: wp.array(dtype=i64),
+    prune_threshold: f64,
+    merge_threshold: f64,
+    max_components: int,
+    order: wp.array(dtype=i32),
+    label: wp.array(dtype=i32),
+    head: wp.array(dtype=i32),
+    sw: wp.array(dtype=f64),
+    sm: wp.array(dtype=vec2d),
+    sP: wp.array(dtype=mat22d),
+    out_off: wp.array(dtype=i32),
+    ow: wp.array(dtype=f64),
+    om: wp.array(dtype=vec2d),
+    oP: wp.array(dtype=mat22d),
+    otype: wp.array(dtype=i32),
+    obid: wp.array(dtype=i64),
+    out_count: wp.array(dtype=i32),
+):
+    """reducer.MixtureReducer.reduce for UE b (one thread per UE).
+
+    Prune w < T; stable sort by weight descending; greedy clusters: the heaviest unassigned j
+    takes every unassigned i of its type with (m_i - m_j)^T P_i^-1 (m_i - m_j) <= U; a
+    cluster is w = sum w_i, m = sum w_i m_i / w, P = sum w_i (P_i + (m - m_i)(m - m_i)^T) / w
+    with its head's type and birth id (left as is when no cluster has two members); cap: keep
+    the J_max heaviest (stable), in cluster order. Scratch arrays share the candidates' layout.
+    """
+    b = wp.tid()
+    base = cand_off[b]
+    n = int(0)
+    for k in range(cand_off[b + 1] - base):
+        if cw[base + k] >= prune_threshold:
+            order[base + n] = base + k
+            n = n + 1
+    for a in range(1, n):
+        key = order[base + a]
+        wk = cw[key]
+        p = a - 1
+        while p >= 0:
+            if cw[order[base + p]] >= wk:
+                break
+            order[base + p + 1] = order[base + p]
+            p = p - 1
+        order[base + p + 1] = key
+
+    for a in range(n):
+        label[base + a] = -1
+    n_clusters = int(0)
+    for a in range(n):
+        if label[base + a] >= 0:
+            continue
+        label[base + a] = n_clusters
+        jj = order[base + a]
+        head[base + n_clusters] = jj
+        mj = cm[jj]
+        tj = ctype[jj]
+        for c in range(a + 1, n):
+            if label[base + c] < 0:
+                ii = order[base + c]
+                if ctype[ii] == tj:
+                    d = cm[ii] - mj
+                    Pi = cP_inv[ii]
+                    d2 = d[0] * (Pi[0, 0] * d[0] + Pi[0, 1] * d[1]) + d[1] * (
+                        Pi[1, 0] * d[0] + Pi[1, 1] * d[1]
+                    )
+                    if d2 <= merge_threshold:
+                        label[base + c] = n_clusters
+        n_clusters = n_clusters + 1
+
+    if n_clusters == n:
+        for a in range(n):
+            ii = order[base + a]
+            sw[base + a] = cw[ii]
+            sm[base + a] = cm[ii]
+            sP[base + a] = cP[ii]
+    else:
+        for c in range(n_clusters):
+            sw[base + c] = f64(0.0)
+            sm[base + c] = vec2d(f64(0.0), f64(0.0))
+            sP[base + c] = mat22d(f64(0.0), f64(0.0), f64(0.0), f64(0.0))
+        for a in range(n):
+            c = base + label[base + a]
+            ii = order[base + a]
+            sw[c] = sw[c] + cw[ii]
+            sm[c] = sm[c] + cw[ii] * cm[ii]
+        for c in range(n_clusters):
+            sm[base + c] = sm[base + c] / sw[base + c]
+        for a in range(n):
+            c = base + label[base + a]
+            ii = order[base + a]
+            s = cm[ii] - sm[c]
+            sP[c] = sP[c] + cw[ii] * (cP[ii] + wp.outer(s, s))
+        for c in range(n_clusters):
+            sP[base + c] = sP[base + c] / sw[base + c]
+
+    dst = out_off[b]
+    kept = int(0)
+    for c in range(n_clusters):
+        keep = n_clusters <= max_components
+        if not keep:
+            wc = sw[base + c]
+            rank = int(0)
+            for e in range(n_clusters):
+                we = sw[base + e]
+                if we > wc or (we == wc and e < c):
+                    rank = rank + 1
+            keep = rank < max_components
+        if keep:
+            ow[dst + kept] = sw[base + c]
+            om[dst + kept] = sm[base + c]
+            oP[dst + kept] = sP[base + c]
+            otype[dst + kept] = ctype[head[base + c]]
+            obid[dst + kept] = cbid[head[base + c]]
+            kept = kept + 1
+    out_count[b] = kept
+
+
+@wp.kernel
+def births_kernel(
+    det_off: wp.array(dtype=i32),
+    detections: wp.array(dtype=vec2d),
+    det_gated: wp.array(dtype=i32),
+    ue: wp.array(dtype=vec2d),
+    noise: mat22d,
+    birth_weight: f64,
+    out_off: wp.array(dtype=i32),
+    post_count: wp.array(dtype=i32),
+    next_birth_id: wp.array(dtype=i64),
+    ow: wp.array(dtype=f64),
+    om: wp.array(dtype=vec2d),
+    oP: wp.array(dtype=mat22d),
+    otype: wp.array(dtype=i32),
+    obid: wp.array(dtype=i64),
+    out_count: wp.array(dtype=i32),
+    birth_count: wp.array(dtype=i32),
+):
+    """birth.MeasurementDrivenBirth for the ungated detections of UE b, after its posterior.
+
+    m = ue + d [cos theta, sin theta], P = G Sigma G^T with G = [[c, -d s], [s, d c]],
+    weight P_B; scatterers of all ungated detections, then reflectors; ids consecutive in
+    detection order from next_birth_id[b], which advances by their number.
+    """
+    b = wp.tid()
+    first = det_off[b]
+    n_det = det_off[b + 1] - first
+    n_birth = int(0)
+    for j in range(n_det):
+        if det_gated[first + j] == 0:
+            n_birth = n_birth + 1
+    dst = out_off[b] + post_count[b]
+    u = ue[b]
+    bid0 = next_birth_id[b]
+    k = int(0)
+    for j in range(n_det):
+        if det_gated[first + j] != 0:
+            continue
+        z = detections[first + j]
+        c = wp.cos(z[1])
+        s = wp.sin(z[1])
+        m = vec2d(u[0] + z[0] * c, u[1] + z[0] * s)
+        G = mat22d(c, -z[0] * s, s, z[0] * c)
+        P = (G @ noise) @ wp.transpose(G)
+        for blk in range(2):
+            q = dst + blk * n_birth + k
+            ow[q] = birth_weight
+            om[q] = m
+            oP[q] = P
+            otype[q] = blk
+            obid[q] = bid0 + wp.int64(k)
+        k = k + 1
+    next_birth_id[b] = bid0 + wp.int64(n_birth)
+    birth_count[b] = n_birth
+    out_count[b] = post_count[b] + 2 * n_birth
+
+
+@wp.kernel
+def advance_ue_kernel(
+    ue: wp.array(dtype=vec2d),
+    ue_prev: wp.array(dtype=vec2d),
+    has_prev: wp.array(dtype=i32),
+    steps: wp.array(dtype=i64),
+):
+    """ue_prev = ue, steps += 1 for every UE."""
+    b = wp.tid()
+    ue_prev[b] = ue[b]
+    has_prev[b] = 1
+    steps[b] = steps[b] + wp.int64(1)
+
+
+@wp.kernel
+def compact_kernel(
+    new_off: wp.array(dtype=i32),
+    src_off: wp.array(dtype=i32),
+    sw: wp.array(dtype=f64),
+    sm: wp.array(dtype=vec2d),
+    sP: wp.array(dtype=mat22d),
+    stype: wp.array(dtype=i32),
+    sbid: wp.array(dtype=i64),
+    w: wp.array(dtype=f64),
+    m: wp.array(dtype=vec2d),
+    P: wp.array(dtype=mat22d),
+    types: wp.array(dtype=i32),
+    bids: wp.array(dtype=i64),
+):
+    """Gather UE b's components from its padded slot src_off[b] to new_off[b] (no gaps)."""
+    k = wp.tid()
+    b = owner(new_off, k)
+    s = src_off[b] + (k - new_off[b])
+    w[k] = sw[s]
+    m[k] = sm[s]
+    P[k] = sP[s]
+    types[k] = stype[s]
+    bids[k] = sbid[s]
+
+
+@wp.kernel
+def pair_counts_kernel(
+    comp_off: wp.array(dtype=i32),
+    det_off: wp.array(dtype=i32),
+    counts: wp.array(dtype=i32),
+):
+    """J_b M_b."""
+    b = wp.tid()
+    counts[b] = (comp_off[b + 1] - comp_off[b]) * (det_off[b + 1] - det_off[b])
+
+
+@wp.kernel
+def slot_kernel(det_off: wp.array(dtype=i32), max_components: int, slot: wp.array(dtype=i32)):
+    """Padded output slot of UE b: b J_max + 2 (detections before b), for b in 0..B."""
+    b = wp.tid()
+    slot[b] = b * max_components + 2 * det_off[b]

@@ -1,0 +1,148 @@
+"""Service configuration: command-line flags with ``RADARMAP_*`` environment fallbacks."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import dataclass, field, fields
+
+BACKENDS = ("numpy", "warp")
+ZENOH_MODES = ("peer", "client", "off")
+
+
+def _env_bool(value: str) -> bool:
+    v = value.strip().lower()
+    if v in ("1", "true", "yes", "on"):
+        return True
+    if v in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"expected a boolean, got {value!r}")
+
+
+def _endpoints(value: str) -> list[str]:
+    return [e.strip() for e in value.split(",") if e.strip()]
+
+
+@dataclass
+class ServiceConfig:
+    """Every setting of the service; defaults run on one laptop.
+
+    Each field has a flag ``--field-name`` and an environment fallback ``RADARMAP_FIELD_NAME``
+    (flags win). Lists (endpoints) are comma-separated in the environment.
+    """
+
+    grpc_address: str = "127.0.0.1:50051"
+    zenoh_mode: str = "peer"  # peer (embedded, listening), client (toward a router), off
+    zenoh_listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    zenoh_connect: list[str] = field(default_factory=list)
+    zenoh_multicast_scouting: bool = False
+    zenoh_publish_maps: bool = True
+    zenoh_map_congestion: str = "drop"  # drop: latest-wins map updates; block: never lose one
+    backend: str = "numpy"
+    auto_create: bool = True
+    history_steps: int = 2000
+    max_pending_per_device: int = 4096
+    max_detections: int = 1024
+    batch_linger_ms: float = 2.0
+    max_batch_devices: int = 4096
+    shutdown_grace_s: float = 10.0
+    log_level: str = "INFO"
+    log_json: bool = True
+
+    def validate(self) -> ServiceConfig:
+        """Raise ValueError naming the setting when one is out of range."""
+        if self.zenoh_mode not in ZENOH_MODES:
+            raise ValueError(f"zenoh_mode: must be one of {ZENOH_MODES}, got {self.zenoh_mode!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend: must be one of {BACKENDS}, got {self.backend!r}")
+        if self.zenoh_map_congestion not in ("drop", "block"):
+            raise ValueError("zenoh_map_congestion: must be 'drop' or 'block'")
+        for name in (
+            "history_steps",
+            "max_pending_per_device",
+            "max_detections",
+            "max_batch_devices",
+        ):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}: must be >= 1")
+        if not self.batch_linger_ms >= 0:
+            raise ValueError("batch_linger_ms: must be >= 0")
+        if not self.shutdown_grace_s >= 0:
+            raise ValueError("shutdown_grace_s: must be >= 0")
+        return self
+
+
+_HELP = {
+    "grpc_address": "gRPC listen address host:port (port 0: any free port)",
+    "zenoh_mode": "Zenoh session mode: peer (embedded, listens), client (connects to a "
+    "router), off (no Zenoh)",
+    "zenoh_listen": "Zenoh listen endpoints, comma-separated (peer mode)",
+    "zenoh_connect": "Zenoh endpoints to connect to, comma-separated (routers or peers)",
+    "zenoh_multicast_scouting": "enable Zenoh multicast scouting (off by default)",
+    "zenoh_publish_maps": "publish each device's map updates on radarmap/v1/ue/{id}/map",
+    "zenoh_map_congestion": "congestion control of map updates: drop (latest wins) or block",
+    "backend": "batched filter stepper: numpy (reference) or warp (radarmap.kernels)",
+    "auto_create": "create unknown devices with the default config on their first batch",
+    "history_steps": "per-device landmark history kept for post-processing (steps)",
+    "max_pending_per_device": "accepted-but-unapplied batches per device before RESOURCE_EXHAUSTED",
+    "max_detections": "maximum detections per batch",
+    "batch_linger_ms": "how long an idle stepper waits for more devices before a step",
+    "max_batch_devices": "maximum devices in one stepper call",
+    "shutdown_grace_s": "on SIGTERM: grace period for in-flight RPCs",
+    "log_level": "log level (DEBUG, INFO, WARNING, ...)",
+    "log_json": "structured JSON logs on stderr (false: plain text)",
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add one flag per ServiceConfig field (defaults resolved later, env first)."""
+    for f in fields(ServiceConfig):
+        flag = "--" + f.name.replace("_", "-")
+        env = "RADARMAP_" + f.name.upper()
+        help_text = f"{_HELP[f.name]} (env {env})"
+        if f.type == "bool":
+            parser.add_argument(
+                flag,
+                dest=f.name,
+                action=argparse.BooleanOptionalAction,
+                default=None,
+                help=help_text,
+            )
+        else:
+            parser.add_argument(
+                flag,
+                dest=f.name,
+                default=None,
+                help=help_text,
+                metavar=f.name.split("_")[-1].upper(),
+            )
+
+
+def from_args(args: argparse.Namespace, environ: dict[str, str] | None = None) -> ServiceConfig:
+    """Flags, else ``RADARMAP_*`` environment variables, else the defaults."""
+    env = os.environ if environ is None else environ
+    cfg = ServiceConfig()
+    for f in fields(ServiceConfig):
+        raw = getattr(args, f.name, None)
+        source = "flag"
+        if raw is None:
+            raw = env.get("RADARMAP_" + f.name.upper())
+            source = "env"
+        if raw is None:
+            continue
+        try:
+            current = getattr(cfg, f.name)
+            if isinstance(current, bool):
+                value = raw if isinstance(raw, bool) else _env_bool(raw)
+            elif isinstance(current, list):
+                value = list(raw) if isinstance(raw, list) else _endpoints(raw)
+            elif isinstance(current, int):
+                value = int(raw)
+            elif isinstance(current, float):
+                value = float(raw)
+            else:
+                value = str(raw)
+        except ValueError as exc:
+            raise ValueError(f"{f.name} ({source}): {exc}") from None
+        setattr(cfg, f.name, value)
+    return cfg.validate()

@@ -1,0 +1,496 @@
+"""The mapping core: per-device filter state, seq rules, and the micro-batching step loop.
+
+Threading model. Everything that decides (seq checks, queues, device table, counters) runs on
+the asyncio loop thread. Filter steps run on one dedicated worker thread: the loop collects one
+pending batch from every device that has one (up to ``max_batch_devices``), groups them by
+filter config (one stepper per distinct config; with the default config that is ONE
+``stepper.step`` call for all devices), and hands them to the worker. While a step runs, new
+batches keep arriving and form the next step. When the loop was idle it lingers
+``batch_linger_ms`` before a step so that concurrent producers share it.
+
+Map state written by the worker (history, online landmarks, snapshot) is guarded by a
+per-device lock that readers (GetMap, Zenoh queries) take briefly.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import importlib
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from radarmap.filter import FilterState, NumpyBatchStepper, PhdConfig
+from radarmap.landmark import LandmarkType
+from radarmap.mapping import LandmarkEstimates, OnlineMap, extract_landmarks, postprocess
+from radarmap.service.config import ServiceConfig
+from radarmap.service.validation import ValidBatch, config_key, phd_config_to_proto
+from radarmap_client.v1 import types_pb2
+
+log = logging.getLogger("radarmap.service.core")
+
+RECENT_SEQS = 1024
+"""How many recently accepted seqs per device are remembered to acknowledge duplicates."""
+
+_PRUNE_EVERY = 256
+
+
+class ServiceError(Exception):
+    """Base of the errors the RPC layer maps to status codes."""
+
+
+class DeviceNotFound(ServiceError):  # noqa: N818
+    pass
+
+
+class DeviceExists(ServiceError):  # noqa: N818
+    pass
+
+
+class StaleSeq(ServiceError):  # noqa: N818
+    pass
+
+
+class Overloaded(ServiceError):  # noqa: N818
+    pass
+
+
+class Draining(ServiceError):  # noqa: N818
+    pass
+
+
+def make_stepper_factory(backend: str) -> Callable[[PhdConfig], object]:
+    """A constructor ``config -> stepper`` for the backend; radarmap.kernels only for warp."""
+    if backend == "numpy":
+        return NumpyBatchStepper
+    if backend == "warp":
+        kernels = importlib.import_module("radarmap.kernels")
+        return kernels.WarpBatchStepper
+    raise ValueError(f"backend: unknown {backend!r}")
+
+
+@dataclass
+class MapSnapshot:
+    """The online map of a device after its latest step (immutable once published)."""
+
+    steps: int = 0
+    last_seq: int = 0
+    last_batch_ns: int = 0
+    updated_ns: int = 0
+    ue_xy: np.ndarray | None = None
+    types: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))
+    xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    covs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))
+    weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    birth_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+
+class Device:
+    """One device: its filter, its bounded history, its queue and seq bookkeeping."""
+
+    def __init__(self, device_id: str, config: PhdConfig, history_steps: int, auto: bool):
+        self.device_id = device_id
+        self.config = config
+        self.key = config_key(config)
+        self.auto_created = auto
+        self.created_ns = time.time_ns()
+        self.filter = FilterState()
+        self.history: deque[LandmarkEstimates] = deque(maxlen=history_steps)
+        self.online = OnlineMap(config)
+        self.lock = threading.Lock()
+        self.snapshot = MapSnapshot()
+        self.pending: deque[tuple[ValidBatch, asyncio.Future | None]] = deque()
+        self.last_accepted: int | None = None
+        self.recent: deque[int] = deque()
+        self.recent_set: set[int] = set()
+        self.duplicates = 0
+        self.rejected = 0
+        self.deleted = False
+        self.watchers: set[asyncio.Event] = set()
+        self._full_cache: tuple[int, types_pb2.DeviceMap] | None = None
+
+    # -- worker thread -------------------------------------------------------------------
+    def record(self, result, batch: ValidBatch, now_ns: int) -> None:
+        """Fold one step's result into the history, the online map and the snapshot."""
+        est = extract_landmarks(result.step, result.ue_xy, result.posterior)
+        shown_xy, shown_types, shown_births = self.online.update(est)
+        rows = {
+            (int(b), int(t)): r
+            for r, (b, t) in enumerate(zip(est.birth_ids, est.types, strict=True))
+        }
+        idx = np.array(
+            [rows[(int(b), int(t))] for b, t in zip(shown_births, shown_types, strict=True)],
+            dtype=np.intp,
+        )
+        snap = MapSnapshot(
+            steps=self.filter.steps,
+            last_seq=batch.seq,
+            last_batch_ns=batch.timestamp_ns,
+            updated_ns=now_ns,
+            ue_xy=np.asarray(result.ue_xy, dtype=np.float64),
+            types=shown_types,
+            xy=shown_xy,
+            covs=est.covs[idx].reshape(-1, 2, 2),
+            weights=est.weights[idx],
+            birth_ids=shown_births,
+        )
+        with self.lock:
+            self.history.append(est)
+            self.snapshot = snap
+        if self.filter.steps % _PRUNE_EVERY == 0:
+            self._prune_online()
+
+    def _prune_online(self) -> None:
+        """Forget OnlineMap counters of births no longer in the mixture (they never return:
+        a birth id's components only descend from it), which bounds its memory."""
+        alive = set(self.filter.mixture.birth_ids.tolist())
+        for store in (self.online._samples, self.online._type_weight):
+            for b in [b for b in store if b not in alive]:
+                del store[b]
+
+    # -- any thread ----------------------------------------------------------------------
+    def map_proto(self, view: int) -> types_pb2.DeviceMap:
+        """The device's map; MAP_VIEW_FULL runs the post-processing over the history."""
+        full = view != types_pb2.MAP_VIEW_ONLINE
+        with self.lock:
+            snap = self.snapshot
+            history = list(self.history) if full else []
+        if full and self._full_cache is not None and self._full_cache[0] == snap.steps:
+            return self._full_cache[1]
+        out = snapshot_proto(self.device_id, snap)
+        if full:
+            out.view = types_pb2.MAP_VIEW_FULL
+            out.history_steps = len(history)
+            offset = snap.steps - len(history)
+            estimate = postprocess(history, self.config)
+            for lm in estimate.landmarks:
+                first, last = int(lm.steps[0]) + offset, int(lm.steps[-1]) + offset
+                if lm.type == LandmarkType.REFLECTOR:
+                    seg = lm.wall_segment()
+                    w = out.walls.add(
+                        birth_id=lm.birth_id,
+                        mean_weight=lm.mean_weight,
+                        first_step=first,
+                        last_step=last,
+                        samples=len(lm.steps),
+                    )
+                    w.start.x_m, w.start.y_m, w.end.x_m, w.end.y_m = (float(v) for v in seg)
+                else:
+                    p = lm.position()
+                    s = out.scatterers.add(
+                        birth_id=lm.birth_id,
+                        mean_weight=lm.mean_weight,
+                        first_step=first,
+                        last_step=last,
+                        samples=len(lm.steps),
+                    )
+                    s.position.x_m, s.position.y_m = float(p[0]), float(p[1])
+            self._full_cache = (snap.steps, out)
+        return out
+
+    def info_proto(self) -> types_pb2.DeviceInfo:
+        out = types_pb2.DeviceInfo(
+            device_id=self.device_id,
+            config=phd_config_to_proto(self.config),
+            steps=self.snapshot.steps,
+            last_accepted_seq=self.last_accepted or 0,
+            pending_batches=len(self.pending),
+            duplicate_batches=self.duplicates,
+            rejected_batches=self.rejected,
+            auto_created=self.auto_created,
+        )
+        out.create_time.FromNanoseconds(self.created_ns)
+        return out
+
+
+def snapshot_proto(device_id: str, snap: MapSnapshot) -> types_pb2.DeviceMap:
+    """The online view of a snapshot as a DeviceMap."""
+    out = types_pb2.DeviceMap(
+        device_id=device_id,
+        steps=snap.steps,
+        last_seq=snap.last_seq,
+        view=types_pb2.MAP_VIEW_ONLINE,
+    )
+    if snap.last_batch_ns:
+        out.last_batch_time.FromNanoseconds(snap.last_batch_ns)
+    if snap.updated_ns:
+        out.updated_time.FromNanoseconds(snap.updated_ns)
+    if snap.ue_xy is not None:
+        out.ue_pose.position.x_m, out.ue_pose.position.y_m = (float(v) for v in snap.ue_xy)
+    for t, p, c, w, b in zip(
+        snap.types.tolist(),
+        snap.xy.tolist(),
+        snap.covs.tolist(),
+        snap.weights.tolist(),
+        snap.birth_ids.tolist(),
+        strict=True,
+    ):
+        lm = out.landmarks.add(type=t + 1, weight=w, birth_id=b)  # LandmarkType + 1 = proto
+        lm.position.x_m, lm.position.y_m = p
+        (lm.covariance.m00, lm.covariance.m01), (lm.covariance.m10, lm.covariance.m11) = c
+    return out
+
+
+@dataclass
+class AcceptResult:
+    duplicate: bool
+    created: bool
+    future: asyncio.Future | None
+
+
+class Stats:
+    """Service counters (loop thread, except the worker's ``applied``/``stepper_calls``)."""
+
+    def __init__(self) -> None:
+        self.accepted = 0
+        self.applied = 0
+        self.duplicates = 0
+        self.grpc_rejected = 0
+        self.zenoh_received = 0
+        self.zenoh_dropped: dict[str, int] = {}
+        self.stepper_calls = 0
+        self.maps_published = 0
+
+
+class MappingCore:
+    """Devices, ingestion (one path for gRPC and Zenoh) and the step loop."""
+
+    def __init__(
+        self,
+        config: ServiceConfig,
+        stepper_factory: Callable[[PhdConfig], object] | None = None,
+        default_config: PhdConfig | None = None,
+    ) -> None:
+        self.config = config
+        self.stepper_factory = stepper_factory or make_stepper_factory(config.backend)
+        self.default_config = default_config or PhdConfig()
+        self.devices: dict[str, Device] = {}
+        self.stats = Stats()
+        self.accepting = True
+        self.on_maps: Callable[[list[tuple[Device, MapSnapshot]]], None] | None = None
+        self._steppers: dict[tuple, object] = {}
+        self._ready: dict[str, None] = {}  # devices with pending batches, in arrival order
+        self._pending_total = 0
+        self._wake: asyncio.Event | None = None
+        self._task: asyncio.Task | None = None
+        self._closing = False
+        self._executor = ThreadPoolExecutor(1, thread_name_prefix="radarmap-step")
+
+    # -- lifecycle -----------------------------------------------------------------------
+    def start(self) -> None:
+        self._wake = asyncio.Event()
+        self._task = asyncio.get_running_loop().create_task(self._run(), name="step-loop")
+
+    async def drain_and_stop(self) -> None:
+        """Apply every accepted batch, then stop the loop and the worker."""
+        self.accepting = False
+        self._closing = True
+        if self._wake is not None:
+            self._wake.set()
+        if self._task is not None:
+            await self._task
+        self._executor.shutdown(wait=True)
+
+    @property
+    def pending_total(self) -> int:
+        return self._pending_total
+
+    # -- devices -------------------------------------------------------------------------
+    def create_device(
+        self, device_id: str, config: PhdConfig, replace: bool = False
+    ) -> tuple[Device, bool]:
+        existing = self.devices.get(device_id)
+        if existing is not None and not replace:
+            if existing.key == config_key(config):
+                return existing, False
+            raise DeviceExists(
+                f"device_id: {device_id!r} exists with a different config (use replace)"
+            )
+        if existing is not None:
+            self.delete_device(device_id)
+        device = Device(device_id, config, self.config.history_steps, auto=False)
+        self.devices[device_id] = device
+        log.info("device created", extra={"device_id": device_id, "replace": replace})
+        return device, True
+
+    def get(self, device_id: str) -> Device:
+        device = self.devices.get(device_id)
+        if device is None:
+            raise DeviceNotFound(f"device_id: no device {device_id!r}")
+        return device
+
+    def delete_device(self, device_id: str) -> int:
+        device = self.devices.pop(device_id, None)
+        if device is None:
+            raise DeviceNotFound(f"device_id: no device {device_id!r}")
+        device.deleted = True
+        discarded = len(device.pending)
+        for _, fut in device.pending:
+            if fut is not None and not fut.done():
+                fut.set_exception(DeviceNotFound(f"device_id: {device_id!r} was deleted"))
+        self._pending_total -= discarded
+        device.pending.clear()
+        self._ready.pop(device_id, None)
+        for event in device.watchers:
+            event.set()
+        log.info("device deleted", extra={"device_id": device_id, "discarded": discarded})
+        return discarded
+
+    # -- ingestion (loop thread) ---------------------------------------------------------
+    def accept(self, batch: ValidBatch, want_future: bool = False) -> AcceptResult:
+        """The one ingestion path: seq rules, auto-create, enqueue. Raises ServiceError."""
+        if not self.accepting:
+            raise Draining("the service is shutting down")
+        device = self.devices.get(batch.device_id)
+        created = False
+        if device is None:
+            if not self.config.auto_create:
+                raise DeviceNotFound(
+                    f"batch.device_id: no device {batch.device_id!r} (auto-create is off)"
+                )
+            device = Device(
+                batch.device_id, self.default_config, self.config.history_steps, auto=True
+            )
+            self.devices[batch.device_id] = device
+            created = True
+            log.info("device auto-created", extra={"device_id": batch.device_id})
+        seq = batch.seq
+        last = device.last_accepted
+        if last is not None and seq <= last:
+            if seq in device.recent_set:
+                device.duplicates += 1
+                self.stats.duplicates += 1
+                return AcceptResult(True, created, None)
+            device.rejected += 1
+            raise StaleSeq(f"batch.seq: {seq} is older than the device's last accepted seq {last}")
+        if len(device.pending) >= self.config.max_pending_per_device:
+            device.rejected += 1
+            raise Overloaded(f"device {batch.device_id!r} has too many pending batches")
+        device.last_accepted = seq
+        device.recent.append(seq)
+        device.recent_set.add(seq)
+        if len(device.recent) > RECENT_SEQS:
+            device.recent_set.discard(device.recent.popleft())
+        batch.received_ns = time.time_ns()
+        fut = asyncio.get_running_loop().create_future() if want_future else None
+        device.pending.append((batch, fut))
+        self._pending_total += 1
+        self._ready[batch.device_id] = None
+        self.stats.accepted += 1
+        if self._wake is not None:
+            self._wake.set()
+        return AcceptResult(False, created, fut)
+
+    # -- the step loop -------------------------------------------------------------------
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        linger = self.config.batch_linger_ms / 1000.0
+        idle = True
+        assert self._wake is not None
+        while True:
+            if not self._ready:
+                if self._closing:
+                    return
+                self._wake.clear()
+                await self._wake.wait()
+                idle = True
+                continue
+            if (
+                idle
+                and linger > 0
+                and not self._closing
+                and (len(self._ready) < self.config.max_batch_devices)
+            ):
+                await asyncio.sleep(linger)
+            idle = False
+            work = self._take()
+            if not work:
+                continue
+            try:
+                published = await loop.run_in_executor(self._executor, self._apply, work)
+            except Exception:  # a stepper bug must not kill the service
+                log.exception("filter step failed", extra={"devices": len(work)})
+                for _, _, fut in work:
+                    if fut is not None and not fut.done():
+                        fut.set_exception(RuntimeError("filter step failed"))
+                continue
+            for device, _, fut in work:
+                if fut is not None and not fut.done():
+                    fut.set_result(True)
+                for event in device.watchers:
+                    event.set()
+            if published:
+                self.stats.maps_published += published
+
+    def _take(self) -> list[tuple[Device, ValidBatch, asyncio.Future | None]]:
+        """One batch (the oldest, i.e. lowest seq) from each ready device."""
+        work = []
+        for device_id in list(self._ready)[: self.config.max_batch_devices]:
+            device = self.devices.get(device_id)
+            if device is None or not device.pending:
+                self._ready.pop(device_id, None)
+                continue
+            batch, fut = device.pending.popleft()
+            self._pending_total -= 1
+            if not device.pending:
+                self._ready.pop(device_id, None)
+            else:  # move to the back: round-robin fairness across steps
+                self._ready.pop(device_id)
+                self._ready[device_id] = None
+            work.append((device, batch, fut))
+        return work
+
+    def _stepper(self, device: Device) -> object:
+        stepper = self._steppers.get(device.key)
+        if stepper is None:
+            stepper = self._steppers[device.key] = self.stepper_factory(device.config)
+        return stepper
+
+    def _apply(self, work: list[tuple[Device, ValidBatch, asyncio.Future | None]]) -> int:
+        """Worker thread: one stepper.step per config group; record; publish maps."""
+        groups: dict[tuple, list[tuple[Device, ValidBatch]]] = {}
+        for device, batch, _ in work:
+            groups.setdefault(device.key, []).append((device, batch))
+        updated: list[tuple[Device, MapSnapshot]] = []
+        for items in groups.values():
+            stepper = self._stepper(items[0][0])
+            states = [d.filter for d, _ in items]
+            ue = np.stack([b.ue_xy for _, b in items])
+            results = stepper.step(states, ue, [b.detections for _, b in items])
+            self.stats.stepper_calls += 1
+            now = time.time_ns()
+            for (device, batch), result in zip(items, results, strict=True):
+                device.record(result, batch, now)
+                updated.append((device, device.snapshot))
+        self.stats.applied += len(updated)
+        if self.on_maps is not None:
+            try:
+                return int(self.on_maps(updated) or 0)
+            except Exception:
+                log.exception("map publication failed")
+        return 0
+
+    # -- stats ---------------------------------------------------------------------------
+    def stats_proto(self) -> types_pb2.ServiceStats:
+        s = self.stats
+        out = types_pb2.ServiceStats(
+            devices=len(self.devices),
+            batches_accepted=s.accepted,
+            batches_applied=s.applied,
+            batches_duplicate=s.duplicates,
+            grpc_rejected=s.grpc_rejected,
+            zenoh_samples_received=s.zenoh_received,
+            zenoh_samples_dropped=sum(s.zenoh_dropped.values()),
+            stepper_calls=s.stepper_calls,
+            pending_batches=self._pending_total,
+            backend=self.config.backend,
+            zenoh_maps_published=s.maps_published,
+        )
+        out.zenoh_dropped_by_reason.update(s.zenoh_dropped)
+        return out

@@ -1,0 +1,174 @@
+"""Validation of incoming messages into plain numpy data.
+
+Every error is a :class:`ValidationError` whose message starts with the offending field's
+path, e.g. ``batch.detections[3].range_m: must be > 0``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from radarmap.filter import PhdConfig
+from radarmap_client.v1 import types_pb2
+
+DEVICE_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+_JACOBIAN = {
+    types_pb2.REFLECTOR_JACOBIAN_UNSPECIFIED: "exact",
+    types_pb2.REFLECTOR_JACOBIAN_EXACT: "exact",
+    types_pb2.REFLECTOR_JACOBIAN_PAPER: "paper",
+}
+
+
+class ValidationError(ValueError):
+    """An invalid field; ``str()`` is ``"path: reason"``."""
+
+    def __init__(self, path: str, reason: str) -> None:
+        super().__init__(f"{path}: {reason}")
+        self.path = path
+        self.reason = reason
+
+
+@dataclass(slots=True)
+class ValidBatch:
+    """A validated DetectionBatch."""
+
+    device_id: str
+    seq: int
+    ue_xy: np.ndarray  # (2,) float64
+    detections: np.ndarray  # (M, 2) float64 [range_m, azimuth_rad]
+    timestamp_ns: int  # device clock, 0 when unset
+    received_ns: int = 0  # service clock (time.time_ns) at acceptance
+
+
+def check_device_id(device_id: str, path: str = "device_id") -> str:
+    """The id if it matches ``^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$``."""
+    if not DEVICE_ID_RE.fullmatch(device_id):
+        raise ValidationError(path, f"must match {DEVICE_ID_RE.pattern} (got {device_id[:80]!r})")
+    return device_id
+
+
+def _finite(value: float, path: str) -> float:
+    if not math.isfinite(value):
+        raise ValidationError(path, f"must be a finite number, got {value!r}")
+    return value
+
+
+def check_spd(m: types_pb2.Matrix2, path: str) -> np.ndarray:
+    """A finite, symmetric, positive definite 2x2 matrix as an array."""
+    a = np.array([[m.m00, m.m01], [m.m10, m.m11]], dtype=np.float64)
+    if not np.isfinite(a).all():
+        raise ValidationError(path, "entries must be finite")
+    if abs(a[0, 1] - a[1, 0]) > 1e-9 * max(1.0, abs(a[0, 1]), abs(a[1, 0])):
+        raise ValidationError(path, "must be symmetric (m01 == m10)")
+    if not (a[0, 0] > 0.0 and a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0] > 0.0):
+        raise ValidationError(path, "must be positive definite")
+    return a
+
+
+def validate_batch(
+    batch: types_pb2.DetectionBatch, path: str = "batch", max_detections: int = 1024
+) -> ValidBatch:
+    """Check every field of a DetectionBatch; the batch as numpy data."""
+    check_device_id(batch.device_id, f"{path}.device_id")
+    if not batch.HasField("ue_pose") or not batch.ue_pose.HasField("position"):
+        raise ValidationError(f"{path}.ue_pose.position", "required")
+    pos = batch.ue_pose.position
+    x = _finite(pos.x_m, f"{path}.ue_pose.position.x_m")
+    y = _finite(pos.y_m, f"{path}.ue_pose.position.y_m")
+    timestamp_ns = 0
+    if batch.HasField("timestamp"):
+        ts = batch.timestamp
+        if not 0 <= ts.nanos < 1_000_000_000:
+            raise ValidationError(f"{path}.timestamp.nanos", "must be in [0, 1e9)")
+        timestamp_ns = ts.seconds * 1_000_000_000 + ts.nanos
+    dets = batch.detections
+    n = len(dets)
+    if n > max_detections:
+        raise ValidationError(f"{path}.detections", f"at most {max_detections} detections, got {n}")
+    if n:
+        z = np.array([(d.range_m, d.azimuth_rad) for d in dets], dtype=np.float64)
+        finite = np.isfinite(z)
+        if not finite.all():
+            i, j = np.argwhere(~finite)[0]
+            name = "range_m" if j == 0 else "azimuth_rad"
+            raise ValidationError(f"{path}.detections[{i}].{name}", "must be a finite number")
+        if not (z[:, 0] > 0.0).all():
+            i = int(np.flatnonzero(~(z[:, 0] > 0.0))[0])
+            raise ValidationError(f"{path}.detections[{i}].range_m", "must be > 0")
+        for i, d in enumerate(dets):
+            if d.HasField("covariance"):
+                check_spd(d.covariance, f"{path}.detections[{i}].covariance")
+    else:
+        z = np.zeros((0, 2))
+    return ValidBatch(batch.device_id, int(batch.seq), np.array([x, y]), z, timestamp_ns)
+
+
+def phd_config_from_proto(config: types_pb2.FilterConfig | None, path: str = "config") -> PhdConfig:
+    """A PhdConfig from a FilterConfig: unset fields take the PhdConfig defaults."""
+    kwargs: dict = {}
+    if config is not None:
+        if config.HasField("measurement_cov"):
+            kwargs["measurement_cov"] = check_spd(config.measurement_cov, f"{path}.measurement_cov")
+        for name in (
+            "clutter_intensity",
+            "detection_probability",
+            "survival_probability",
+            "birth_weight",
+            "prune_threshold",
+            "merge_threshold",
+            "max_components",
+            "gate_threshold",
+            "extraction_threshold",
+            "min_track_samples",
+            "scatterer_weight_ratio",
+        ):
+            if config.HasField(name):
+                kwargs[name] = getattr(config, name)
+        if config.reflector_jacobian not in _JACOBIAN:
+            raise ValidationError(f"{path}.reflector_jacobian", "unknown value")
+        kwargs["reflector_jacobian"] = _JACOBIAN[config.reflector_jacobian]
+    try:
+        return PhdConfig(**kwargs)
+    except ValueError as exc:
+        field, _, reason = str(exc).partition(": ")
+        raise ValidationError(f"{path}.{field}", reason or str(exc)) from None
+
+
+def phd_config_to_proto(config: PhdConfig) -> types_pb2.FilterConfig:
+    """The FilterConfig with every field set."""
+    cov = np.asarray(config.measurement_cov)
+    out = types_pb2.FilterConfig(
+        clutter_intensity=config.clutter_intensity,
+        detection_probability=config.detection_probability,
+        survival_probability=config.survival_probability,
+        birth_weight=config.birth_weight,
+        prune_threshold=config.prune_threshold,
+        merge_threshold=config.merge_threshold,
+        max_components=int(config.max_components),
+        gate_threshold=config.gate_threshold,
+        extraction_threshold=config.extraction_threshold,
+        min_track_samples=int(config.min_track_samples),
+        reflector_jacobian=(
+            types_pb2.REFLECTOR_JACOBIAN_PAPER
+            if config.reflector_jacobian == "paper"
+            else types_pb2.REFLECTOR_JACOBIAN_EXACT
+        ),
+    )
+    if hasattr(config, "scatterer_weight_ratio"):
+        out.scatterer_weight_ratio = config.scatterer_weight_ratio
+    out.measurement_cov.m00, out.measurement_cov.m01 = float(cov[0, 0]), float(cov[0, 1])
+    out.measurement_cov.m10, out.measurement_cov.m11 = float(cov[1, 0]), float(cov[1, 1])
+    return out
+
+
+def config_key(config: PhdConfig) -> tuple:
+    """A hashable identity of a PhdConfig (devices with equal keys share a stepper)."""
+    return tuple(
+        tuple(np.asarray(v, dtype=np.float64).ravel().tolist()) if isinstance(v, np.ndarray) else v
+        for v in (getattr(config, f.name) for f in dataclasses.fields(config))
+    )

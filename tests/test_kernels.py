@@ -1,0 +1,341 @@
+"""The Warp kernels (CPU device) against their numpy twins in radarmap.filter."""
+
+import copy
+
+import numpy as np
+import pytest
+import warp as wp
+
+from radarmap.filter.birth import MeasurementDrivenBirth
+from radarmap.filter.config import PhdConfig
+from radarmap.filter.mixture import GaussianMixture
+from radarmap.filter.phd import FilterState, NumpyBatchStepper
+from radarmap.filter.predictor import PhdPredictor
+from radarmap.filter.reducer import MixtureReducer
+from radarmap.filter.updater import PhdUpdater, component_terms, pair_likelihoods
+from radarmap.kernels import batch as kb
+from radarmap.kernels.synthetic import corridor_walk, dense_batch
+
+DEVICE = "cpu"
+RTOL = 1e-9
+ATOL = 1e-12
+
+
+def close(a: np.ndarray, b: np.ndarray) -> None:
+    assert np.all(np.isfinite(b))
+    np.testing.assert_allclose(b, a, rtol=RTOL, atol=ATOL)
+
+
+def same_mixture(ref: GaussianMixture, got: GaussianMixture) -> None:
+    assert len(ref) == len(got)
+    np.testing.assert_array_equal(got.types, ref.types)
+    np.testing.assert_array_equal(got.birth_ids, ref.birth_ids)
+    close(ref.weights, got.weights)
+    close(ref.means, got.means)
+    close(ref.covs, got.covs)
+
+
+def same_multiset(ref: GaussianMixture, got: GaussianMixture) -> None:
+    """Equal after sorting both by (birth_id, type, weight rounded to 1e-12 relative)."""
+
+    def key(m: GaussianMixture) -> np.ndarray:
+        w = np.round(np.log(np.maximum(m.weights, 1e-300)) * 1e10)
+        return np.lexsort((w, m.types, m.birth_ids))
+
+    same_mixture(ref.select(key(ref)), got.select(key(got)))
+
+
+def random_mixture(rng: np.random.Generator, n: int, centre: np.ndarray) -> GaussianMixture:
+    A = rng.normal(0.0, 0.3, (n, 2, 2))
+    return GaussianMixture(
+        weights=rng.uniform(1e-4, 1.0, n),
+        means=centre + rng.uniform(-12.0, 12.0, (n, 2)),
+        covs=A @ np.swapaxes(A, 1, 2) + 0.01 * np.eye(2),
+        types=rng.integers(0, 2, n).astype(np.int8),
+        birth_ids=rng.integers(0, 1000, n),
+    )
+
+
+def random_batch(seed: int, sizes: list[tuple[int, int]]):
+    """Per UE (J_b, M_b): a random mixture, a UE position, a previous one, and detections."""
+    rng = np.random.default_rng(seed)
+    ue = rng.uniform(-50.0, 50.0, (len(sizes), 2))
+    prev = ue + rng.normal(0.0, 0.7, ue.shape)
+    mixtures = [random_mixture(rng, J, ue[b]) for b, (J, _) in enumerate(sizes)]
+    dets = [
+        np.stack([rng.uniform(0.5, 17.0, M), rng.uniform(-np.pi, np.pi, M)], axis=1)
+        for _, M in sizes
+    ]
+    return mixtures, ue, prev, dets
+
+
+def upload(mixtures, ue, prev, dets):
+    mix = kb.Mixtures.from_host(mixtures, DEVICE)
+    det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
+    return (
+        mix,
+        wp.array(ue, dtype=wp.vec2d, device=DEVICE),
+        wp.array(prev, dtype=wp.vec2d, device=DEVICE),
+        wp.array(np.ones(len(ue), dtype=np.int32), dtype=wp.int32, device=DEVICE),
+        wp.array(det_off, dtype=wp.int32, device=DEVICE),
+        wp.array(np.concatenate(dets).reshape(-1, 2), dtype=wp.vec2d, device=DEVICE),
+        det_off,
+    )
+
+
+SIZES = [(7, 5), (0, 4), (12, 0), (1, 1), (30, 9), (0, 0), (3, 20)]
+
+
+@pytest.mark.parametrize("jacobian", ["exact", "paper"])
+def test_predict_and_component_terms(jacobian: str) -> None:
+    config = PhdConfig(reflector_jacobian=jacobian)
+    mixtures, ue, prev, dets = random_batch(1, SIZES)
+    mix, ue_d, prev_d, has, *_ = upload(mixtures, ue, prev, dets)
+    terms = kb.predict_terms(mix, prev_d, has, ue_d, config)
+    off = mix.offsets.numpy()
+    predictor = PhdPredictor(config.survival_probability, jacobian)
+    for b, m in enumerate(mixtures):
+        s = slice(off[b], off[b + 1])
+        pred = predictor.predict(m, prev[b], ue[b])
+        close(pred.weights, terms.weights.numpy()[s])
+        close(pred.means, terms.means.numpy()[s])
+        close(pred.covs, terms.covs.numpy()[s])
+        ref = component_terms(pred.means, pred.covs, ue[b], config.measurement_cov)
+        close(ref.predicted_z, terms.h.numpy()[s])
+        close(ref.innovation_cov, terms.S.numpy()[s])
+        close(ref.innovation_cov_inv, terms.S_inv.numpy()[s])
+        close(ref.gain, terms.gain.numpy()[s])
+        close(ref.posterior_cov, terms.posterior_cov.numpy()[s])
+        close(ref.log_normaliser, terms.log_norm.numpy()[s])
+
+
+def test_pair_kernel_matches_numpy() -> None:
+    config = PhdConfig(gate_threshold=30.0)  # a wide gate, so that many pairs gate
+    mixtures, ue, prev, dets = random_batch(2, SIZES)
+    mix, ue_d, prev_d, has, det_off_d, z_d, _ = upload(mixtures, ue, prev, dets)
+    terms = kb.predict_terms(mix, prev_d, has, ue_d, config)
+    pairs = kb.pair_likelihoods(mix.offsets, terms, det_off_d, z_d, config)
+    off = mix.offsets.numpy()
+    p_off = pairs.offsets.numpy()
+    assert p_off[-1] == sum(J * M for J, M in SIZES)
+    n_gated = 0
+    for b, m in enumerate(mixtures):
+        J, M = SIZES[b]
+        s = slice(p_off[b], p_off[b + 1])
+        pred = PhdPredictor(config.survival_probability).predict(m, prev[b], ue[b])
+        ref = pair_likelihoods(
+            component_terms(pred.means, pred.covs, ue[b], config.measurement_cov),
+            dets[b],
+            config.gate_threshold,
+        )
+        close(ref.innovation, pairs.innovation.numpy()[s].reshape(J, M, 2))
+        close(ref.mahalanobis2, pairs.mahalanobis2.numpy()[s].reshape(J, M))
+        close(ref.likelihood, pairs.likelihood.numpy()[s].reshape(J, M))
+        gate = pairs.gate.numpy()[s].reshape(J, M).astype(bool)
+        np.testing.assert_array_equal(gate, ref.in_gate)
+        n_gated += int(gate.sum())
+        assert off[b + 1] - off[b] == J
+    assert n_gated > 10
+
+
+def test_wrap_angle_at_the_seam() -> None:
+    """Detections and components on both sides of azimuth +-pi wrap like numpy's."""
+    ue = np.zeros((1, 2))
+    mixture = GaussianMixture(
+        weights=np.ones(3),
+        means=np.array([[-5.0, 1e-9], [-5.0, -1e-9], [-5.0, 0.0]]),
+        covs=np.tile(0.05 * np.eye(2), (3, 1, 1)),
+        types=np.zeros(3, dtype=np.int8),
+        birth_ids=np.arange(3),
+    )
+    dets = [np.array([[5.0, np.pi], [5.0, -np.pi], [5.0, np.pi - 1e-12], [5.0, 3 * np.pi]])]
+    mix, ue_d, prev_d, has, det_off_d, z_d, _ = upload([mixture], ue, ue, dets)
+    config = PhdConfig()
+    terms = kb.predict_terms(mix, prev_d, has, ue_d, config)
+    pairs = kb.pair_likelihoods(mix.offsets, terms, det_off_d, z_d, config)
+    ref = pair_likelihoods(
+        component_terms(mixture.means, mixture.covs, ue[0], config.measurement_cov),
+        dets[0],
+        config.gate_threshold,
+    )
+    close(ref.innovation, pairs.innovation.numpy().reshape(3, 4, 2))
+
+
+def test_update_matches_numpy() -> None:
+    config = PhdConfig(gate_threshold=12.0)
+    mixtures, ue, prev, dets = random_batch(3, SIZES)
+    mix, ue_d, prev_d, has, det_off_d, z_d, det_off = upload(mixtures, ue, prev, dets)
+    terms = kb.predict_terms(mix, prev_d, has, ue_d, config)
+    pairs = kb.pair_likelihoods(mix.offsets, terms, det_off_d, z_d, config)
+    cand, gated = kb.update(mix, terms, pairs, det_off_d, len(z_d), config)
+    got = cand.split()
+    gated = gated.numpy().astype(bool)
+    updater = PhdUpdater(
+        config.measurement_cov,
+        config.detection_probability,
+        config.clutter_intensity,
+        config.gate_threshold,
+    )
+    for b, m in enumerate(mixtures):
+        pred = PhdPredictor(config.survival_probability).predict(m, prev[b], ue[b])
+        ref = updater.update(pred, ue[b], dets[b])
+        same_mixture(ref.posterior, got[b])
+        np.testing.assert_array_equal(gated[det_off[b] : det_off[b + 1]], ref.gated)
+
+
+def clustered_mixture(rng: np.random.Generator, n: int) -> GaussianMixture:
+    """Components in a few tight clumps (so that merging happens), with some light ones."""
+    centres = rng.uniform(-5.0, 5.0, (max(1, n // 6), 2))
+    m = random_mixture(rng, n, np.zeros(2))
+    m.means = centres[rng.integers(0, len(centres), n)] + rng.normal(0.0, 0.2, (n, 2))
+    m.covs = m.covs * 0.3
+    m.weights = np.where(rng.random(n) < 0.2, 1e-4, m.weights)
+    m.weights[: n // 4] = m.weights[:1].sum()  # ties in weight: the stable order matters
+    return m
+
+
+@pytest.mark.parametrize("max_components", [50, 4])
+def test_reduce_matches_numpy(max_components: int) -> None:
+    config = PhdConfig(max_components=max_components, merge_threshold=4.0)
+    rng = np.random.default_rng(4)
+    mixtures = [clustered_mixture(rng, n) for n in (0, 1, 2, 9, 40, 120, 5)]
+    cand = kb.Mixtures.from_host(mixtures, DEVICE)
+    B = len(mixtures)
+    slot = wp.array(np.arange(B + 1, dtype=np.int32) * 200, dtype=wp.int32, device=DEVICE)
+    out = kb.Mixtures.allocate(200 * B, slot)
+    counts = kb.reduce(cand, out, slot, config).numpy()
+    flat, _ = out.to_host()
+    reducer = MixtureReducer(config.prune_threshold, config.merge_threshold, max_components)
+    merged = 0
+    for b, m in enumerate(mixtures):
+        ref = reducer.reduce(m)
+        same_mixture(ref, flat.select(slice(200 * b, 200 * b + counts[b])))
+        merged += len(reducer.prune(m)) - len(reducer.merge(reducer.prune(m)))
+    assert merged > 10
+
+
+def test_births_match_numpy() -> None:
+    config = PhdConfig()
+    rng = np.random.default_rng(5)
+    _, ue, _, dets = random_batch(5, [(0, M) for M in (6, 0, 1, 13)])
+    gated = [rng.random(len(z)) < 0.4 for z in dets]
+    next_ids = np.array([0, 7, 3, 100], dtype=np.int64)
+    det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
+    B = len(dets)
+    slot = wp.array(np.arange(B + 1, dtype=np.int32) * 40, dtype=wp.int32, device=DEVICE)
+    out = kb.Mixtures.allocate(40 * B, slot)
+    post = np.array([0, 2, 5, 1], dtype=np.int32)
+    ids_d = wp.array(next_ids, dtype=wp.int64, device=DEVICE)
+    total, n_birth = kb.births(
+        wp.array(det_off, dtype=wp.int32, device=DEVICE),
+        wp.array(np.concatenate(dets), dtype=wp.vec2d, device=DEVICE),
+        wp.array(np.concatenate(gated).astype(np.int32), dtype=wp.int32, device=DEVICE),
+        wp.array(ue, dtype=wp.vec2d, device=DEVICE),
+        ids_d,
+        out,
+        slot,
+        wp.array(post, dtype=wp.int32, device=DEVICE),
+        config,
+    )
+    flat, _ = out.to_host()
+    birth = MeasurementDrivenBirth(config.measurement_cov, config.birth_weight)
+    for b in range(B):
+        ref = birth.births(ue[b], dets[b][~gated[b]], int(next_ids[b]))
+        start = 40 * b + post[b]
+        same_mixture(ref, flat.select(slice(start, start + len(ref))))
+        assert total.numpy()[b] == post[b] + len(ref)
+        assert ids_d.numpy()[b] == next_ids[b] + n_birth.numpy()[b]
+
+
+def run_both(config: PhdConfig, steps, states=None):
+    """Run numpy and Warp steppers side by side; assert equal results at every step."""
+    B = len(steps[0][0])
+    ref_states = states or [FilterState() for _ in range(B)]
+    got_states = copy.deepcopy(ref_states)
+    ref_stepper = NumpyBatchStepper(config)
+    got_stepper = kb.WarpBatchStepper(config, DEVICE)
+    for ue, dets in steps:
+        ref = ref_stepper.step(ref_states, ue, dets)
+        got = got_stepper.step(got_states, ue, dets)
+        for r, g in zip(ref, got, strict=True):
+            assert r.step == g.step
+            np.testing.assert_array_equal(r.ue_xy, g.ue_xy)
+            np.testing.assert_array_equal(r.gated, g.gated)
+            same_mixture(r.posterior, g.posterior)
+            same_mixture(r.births, g.births)
+        for r, g in zip(ref_states, got_states, strict=True):
+            same_mixture(r.mixture, g.mixture)
+            assert (r.next_birth_id, r.steps) == (g.next_birth_id, g.steps)
+            np.testing.assert_array_equal(r.ue_xy, g.ue_xy)
+    return ref_states
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        PhdConfig(),
+        PhdConfig(reflector_jacobian="paper", max_components=6, merge_threshold=4.0),
+    ],
+    ids=["paper-defaults", "paper-jacobian-cap6"],
+)
+def test_whole_step_corridor(config: PhdConfig) -> None:
+    states = run_both(config, corridor_walk(5, 10, seed=6, clutter=3))
+    assert sum(len(s.mixture) for s in states) > 20
+
+
+def test_whole_step_empty_ues() -> None:
+    """UEs without components, without detections, or without both, beside normal ones."""
+    steps = corridor_walk(4, 4, seed=7)
+    for k, (_, dets) in enumerate(steps):
+        dets[1] = np.zeros((0, 2))  # never detects: never has components either
+        if k % 2:
+            dets[2] = np.zeros((0, 2))  # has components, sometimes no detections
+    run_both(PhdConfig(), steps)
+
+
+def test_whole_step_single_ue() -> None:
+    run_both(PhdConfig(), corridor_walk(1, 8, seed=8))
+
+
+def test_whole_step_ues_far_apart_in_size() -> None:
+    big, ue_big, dets_big = dense_batch(1, 200, 60, seed=9)
+    small, ue_small, dets_small = dense_batch(2, 1, 1, seed=10)
+    states = big + small + [FilterState()]
+    ue = np.concatenate([ue_big, ue_small, [[3.0, 4.0]]])
+    dets = dets_big + dets_small + [np.array([[2.0, 0.5]])]
+    drift = [(ue + 0.3 * k, [z + np.array([0.01 * k, 0.0]) for z in dets]) for k in range(3)]
+    run_both(PhdConfig(), drift, states)
+
+
+def test_device_batch_round_trip_and_steps() -> None:
+    """from_states/to_states preserve the state; device steps equal numpy's.
+
+    The UE stands still and sees the same detections every step, so births of different
+    detections reach weights equal to within rounding; their order in the sort by weight is
+    then decided by the last bit, so the mixtures are compared as multisets.
+    """
+    states, ue, dets = dense_batch(3, 20, 10, seed=11)
+    states.append(FilterState())
+    ue = np.concatenate([ue, [[0.0, 0.0]]])
+    dets.append(np.array([[1.0, 0.0]]))
+    batch = kb.DeviceMixtureBatch.from_states(states, device=DEVICE)
+    for s, t in zip(states, batch.to_states(), strict=True):
+        same_mixture(s.mixture, t.mixture)
+        assert (s.next_birth_id, s.steps) == (t.next_birth_id, t.steps)
+        assert (s.ue_xy is None) == (t.ue_xy is None)
+    det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])])
+    ref = copy.deepcopy(states)
+    stepper = NumpyBatchStepper()
+    for _ in range(3):
+        stepper.step(ref, ue, dets)
+        out = batch.step(ue, det_off, np.concatenate(dets))
+    for r, t in zip(ref, batch.to_states(), strict=True):
+        same_multiset(r.mixture, t.mixture)
+        assert (r.next_birth_id, r.steps) == (t.next_birth_id, t.steps)
+    assert out.posterior_count.numpy().shape == (4,)
+
+
+def test_default_device_and_input_checks() -> None:
+    assert kb.WarpBatchStepper().device == ("cuda:0" if wp.get_cuda_device_count() else "cpu")
+    with pytest.raises(ValueError):
+        kb.WarpBatchStepper(device=DEVICE).step([FilterState()], np.zeros((2, 2)), [])

@@ -1,0 +1,425 @@
+"""The mapping service end to end: a real grpc.aio server on loopback, real gRPC clients and
+real Zenoh sessions (peer mode, explicit tcp/127.0.0.1 endpoints, multicast scouting off)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+from radarmap.filter import PhdConfig
+from radarmap.mapping import OnlineMap, postprocess
+from radarmap.measurement import SingleBounceModel, simulate_scans
+from radarmap.scenario import load_scenario
+from radarmap.service.config import ServiceConfig
+from radarmap.service.server import ServiceThread
+from radarmap.simulate import run_filter
+from radarmap_client import RadarmapClient, UePublisher, make_batch
+from radarmap_client.publisher import zenoh_config
+from radarmap_client.v1 import types_pb2
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.timeout(60)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate, timeout_s: float = 10.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def service():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = ServiceConfig(
+        grpc_address="127.0.0.1:0",
+        zenoh_listen=[endpoint],
+        log_json=True,
+        zenoh_map_congestion="block",
+    )
+    with ServiceThread(cfg) as svc:
+        svc.endpoint = endpoint
+        yield svc
+
+
+@pytest.fixture(scope="module")
+def client(service):
+    with RadarmapClient(service.target, timeout_s=20) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def scans():
+    return simulate_scans(
+        load_scenario("corridor"), SingleBounceModel(), np.random.default_rng(7), 0.25
+    )
+
+
+def batch(device="dev-a", seq=1, ue=(60.0, 36.0), dets=((2.0, 1.5), (3.0, -1.5))):
+    return make_batch(device, seq, ue, dets)
+
+
+def code_of(fn) -> tuple[grpc.StatusCode, str]:
+    with pytest.raises(grpc.RpcError) as info:
+        fn()
+    return info.value.code(), info.value.details()
+
+
+# -- generated code, protos ----------------------------------------------------------------
+
+
+def test_generated_code_is_up_to_date():
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "clients/python/gen_protos.py"), "--check"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_buf_lint_clean():
+    buf = Path(sys.executable).parent / "buf"
+    if not buf.exists():
+        pytest.skip("buf not installed (pip install buf-bin==1.75.0)")
+    out = subprocess.run(
+        [str(buf), "lint"], cwd=ROOT / "protos", capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+# -- reflection and health -----------------------------------------------------------------
+
+
+def test_reflection_lists_the_service(service):
+    with grpc.insecure_channel(service.target) as ch:
+        stub = reflection_pb2_grpc.ServerReflectionStub(ch)
+        responses = stub.ServerReflectionInfo(
+            iter([reflection_pb2.ServerReflectionRequest(list_services="")]), timeout=5
+        )
+        names = {s.name for r in responses for s in r.list_services_response.service}
+    assert "radarmap.v1.MappingService" in names
+    assert "grpc.health.v1.Health" in names
+
+
+def test_health_serving_then_not_serving_while_draining():
+    cfg = ServiceConfig(grpc_address="127.0.0.1:0", zenoh_mode="off", shutdown_grace_s=2)
+    svc = ServiceThread(cfg).start()
+    with grpc.insecure_channel(svc.target) as ch:
+        stub = health_pb2_grpc.HealthStub(ch)
+        for name in ("", "radarmap.v1.MappingService"):
+            got = stub.Check(health_pb2.HealthCheckRequest(service=name), timeout=5)
+            assert got.status == health_pb2.HealthCheckResponse.SERVING
+        watch = stub.Watch(health_pb2.HealthCheckRequest(service=""), timeout=10)
+        assert next(watch).status == health_pb2.HealthCheckResponse.SERVING
+        svc.service.request_stop()
+        assert next(watch).status == health_pb2.HealthCheckResponse.NOT_SERVING
+    svc.stop()
+
+
+# -- validation ----------------------------------------------------------------------------
+
+
+def _mutations():
+    def det(i, **kw):
+        def f(b):
+            for k, v in kw.items():
+                setattr(b.detections[i], k, v)
+
+        return f
+
+    def cov(m00, m01, m10, m11):
+        def f(b):
+            c = b.detections[1].covariance
+            c.m00, c.m01, c.m10, c.m11 = m00, m01, m10, m11
+
+        return f
+
+    return [
+        (lambda b: setattr(b, "device_id", "bad id!"), "batch.device_id"),
+        (lambda b: setattr(b, "device_id", ""), "batch.device_id"),
+        (lambda b: setattr(b, "device_id", "x" * 65), "batch.device_id"),
+        (lambda b: setattr(b, "device_id", "-lead"), "batch.device_id"),
+        (lambda b: b.ClearField("ue_pose"), "batch.ue_pose.position: required"),
+        (lambda b: setattr(b.ue_pose.position, "x_m", float("nan")), "ue_pose.position.x_m"),
+        (lambda b: setattr(b.ue_pose.position, "y_m", float("inf")), "ue_pose.position.y_m"),
+        (det(1, range_m=0.0), "batch.detections[1].range_m: must be > 0"),
+        (det(0, range_m=-2.0), "batch.detections[0].range_m: must be > 0"),
+        (det(1, range_m=float("nan")), "batch.detections[1].range_m: must be a finite"),
+        (det(1, azimuth_rad=float("inf")), "batch.detections[1].azimuth_rad: must be a finite"),
+        (cov(1.0, 0.5, 0.4, 1.0), "batch.detections[1].covariance: must be symmetric"),
+        (cov(1.0, 2.0, 2.0, 1.0), "batch.detections[1].covariance: must be positive definite"),
+        (cov(float("nan"), 0, 0, 1), "batch.detections[1].covariance: entries must be finite"),
+        (lambda b: [b.detections.add(range_m=1.0) for _ in range(1025)], "batch.detections: at"),
+        (lambda b: setattr(b.timestamp, "nanos", -1), "batch.timestamp.nanos"),
+    ]
+
+
+@pytest.mark.parametrize(("mutate", "message"), _mutations())
+def test_invalid_batch_is_rejected_naming_the_field(client, mutate, message):
+    client.push(batch("val-dev", seq=1), wait_for_step=True) if not any(
+        d.device_id == "val-dev" for d in client.list_devices().devices
+    ) else None
+    before = client.get_map("val-dev", view=types_pb2.MAP_VIEW_ONLINE).steps
+    bad = batch("val-dev", seq=1000)
+    mutate(bad)
+    code, details = code_of(lambda: client.push(bad))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT
+    assert message in details
+    assert client.get_map("val-dev", view=types_pb2.MAP_VIEW_ONLINE).steps == before
+    # the bad seq 1000 was not accepted: seq 2 still is
+    assert client.push(batch("val-dev", seq=2 + before), wait_for_step=True).applied
+
+
+def test_valid_covariance_is_accepted(client):
+    b = make_batch("cov-dev", 1, (60, 36), [(2.0, 0.1)], covariances=[(0.1, 0.01, 0.01, 0.02)])
+    assert client.push(b, wait_for_step=True).applied
+
+
+@pytest.mark.parametrize(
+    ("config", "field"),
+    [
+        (types_pb2.FilterConfig(detection_probability=1.5), "config.detection_probability"),
+        (types_pb2.FilterConfig(survival_probability=0.0), "config.survival_probability"),
+        (types_pb2.FilterConfig(clutter_intensity=-1), "config.clutter_intensity"),
+        (types_pb2.FilterConfig(max_components=0), "config.max_components"),
+        (types_pb2.FilterConfig(min_track_samples=0), "config.min_track_samples"),
+        (types_pb2.FilterConfig(gate_threshold=float("nan")), "config.gate_threshold"),
+        (
+            types_pb2.FilterConfig(measurement_cov=types_pb2.Matrix2(m00=1, m01=2, m10=2, m11=1)),
+            "config.measurement_cov",
+        ),
+    ],
+)
+def test_invalid_config_is_rejected(client, config, field):
+    code, details = code_of(lambda: client.create_device("cfg-dev", config))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT
+    assert details.startswith(field)
+
+
+def test_create_device_rules(client):
+    created = client.create_device("life-dev", types_pb2.FilterConfig(merge_threshold=20))
+    assert created.created and created.device.config.merge_threshold == 20
+    assert created.device.config.detection_probability == PhdConfig().detection_probability
+    assert not client.create_device("life-dev", types_pb2.FilterConfig(merge_threshold=20)).created
+    code, _ = code_of(lambda: client.create_device("life-dev"))
+    assert code == grpc.StatusCode.ALREADY_EXISTS
+    client.push(batch("life-dev", 1), wait_for_step=True)
+    replaced = client.create_device("life-dev", replace=True)
+    assert replaced.created and replaced.device.steps == 0
+    code, _ = code_of(lambda: client.create_device("bad/id"))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT
+    assert client.delete_device("life-dev").discarded_batches == 0
+    assert code_of(lambda: client.delete_device("life-dev"))[0] == grpc.StatusCode.NOT_FOUND
+
+
+def test_unknown_device_is_not_found(client):
+    assert code_of(lambda: client.get_map("nobody"))[0] == grpc.StatusCode.NOT_FOUND
+    assert code_of(lambda: next(client.watch_map("nobody")))[0] == grpc.StatusCode.NOT_FOUND
+
+
+def test_auto_create_off_answers_not_found():
+    cfg = ServiceConfig(grpc_address="127.0.0.1:0", zenoh_mode="off", auto_create=False)
+    with ServiceThread(cfg) as svc, RadarmapClient(svc.target) as c:
+        code, details = code_of(lambda: c.push(batch("ghost", 1)))
+        assert code == grpc.StatusCode.NOT_FOUND and "batch.device_id" in details
+        c.create_device("ghost")
+        assert c.push(batch("ghost", 1), wait_for_step=True).applied
+
+
+# -- seq rules -----------------------------------------------------------------------------
+
+
+def test_seq_duplicates_and_stale(client):
+    r = client.push(batch("seq-dev", 5), wait_for_step=True)
+    assert r.device_created and r.applied and not r.duplicate
+    dup = client.push(batch("seq-dev", 5), wait_for_step=True)
+    assert dup.duplicate and not dup.applied
+    assert client.push(batch("seq-dev", 9), wait_for_step=True).applied  # gaps are fine
+    assert client.push(batch("seq-dev", 5)).duplicate  # an earlier accepted seq: duplicate
+    code, details = code_of(lambda: client.push(batch("seq-dev", 7)))  # never seen, older
+    assert code == grpc.StatusCode.FAILED_PRECONDITION and details.startswith("batch.seq")
+    m = client.get_map("seq-dev")
+    assert m.steps == 2 and m.last_seq == 9
+    info = {d.device_id: d for d in client.list_devices().devices}["seq-dev"]
+    assert info.duplicate_batches == 2 and info.rejected_batches == 1
+    assert info.auto_created and info.last_accepted_seq == 9
+
+
+def test_stream_accepts_many_and_aborts_on_the_first_bad_one(client):
+    good = [batch("stream-dev", k) for k in range(1, 101)]
+    r = client.stream([*good, batch("stream-dev", 50)], per_message=16)
+    assert (r.accepted, r.duplicates, r.devices_created) == (100, 1, 1)
+    bad = [batch("stream-dev", k) for k in range(101, 106)]
+    bad[3].detections[0].range_m = -1
+    code, details = code_of(lambda: client.stream(bad, per_message=2))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT
+    assert details.startswith("batches[3].detections[0].range_m")
+    wait_for(lambda: client.get_map("stream-dev", view=types_pb2.MAP_VIEW_ONLINE).steps == 103)
+    assert client.get_map("stream-dev").last_seq == 103
+
+
+# -- maps ----------------------------------------------------------------------------------
+
+
+def test_map_matches_the_offline_filter(client, scans):
+    config = PhdConfig()
+    offline = postprocess(run_filter(scans, config), config)
+    batches = [make_batch("offline-dev", k + 1, s.ue_xy, s.detections) for k, s in enumerate(scans)]
+    assert client.stream(batches).accepted == len(scans)
+    wait_for(
+        lambda: client.get_map("offline-dev", view=types_pb2.MAP_VIEW_ONLINE).steps == len(scans),
+        what="all steps applied",
+    )
+    m = client.get_map("offline-dev")
+    assert m.view == types_pb2.MAP_VIEW_FULL and m.history_steps == len(scans)
+    walls = np.array([[w.start.x_m, w.start.y_m, w.end.x_m, w.end.y_m] for w in m.walls])
+    sc = np.array([[s.position.x_m, s.position.y_m] for s in m.scatterers])
+    assert len(walls) == len(offline.walls) > 0 and len(sc) == len(offline.scatterers)
+    np.testing.assert_allclose(walls.reshape(-1, 4), offline.walls, atol=1e-12)
+    np.testing.assert_allclose(sc.reshape(-1, 2), offline.scatterers, atol=1e-12)
+    births = [lm.birth_id for lm in offline.landmarks]
+    assert sorted([w.birth_id for w in m.walls] + [s.birth_id for s in m.scatterers]) == births
+    # the online view is OnlineMap's last step
+    online = OnlineMap(config)
+    shown = [online.update(est) for est in run_filter(scans, config)][-1]
+    got = sorted((lm.birth_id, lm.type - 1, lm.position.x_m, lm.position.y_m) for lm in m.landmarks)
+    want = sorted(
+        (int(b), int(t), float(x), float(y))
+        for (x, y), t, b in zip(shown[0], shown[1], shown[2], strict=True)
+    )
+    assert got == want
+
+
+def test_watch_map_streams_updates(client):
+    client.push(batch("watch-dev", 1), wait_for_step=True)
+    seen = []
+
+    def watch():
+        for m in client.watch_map("watch-dev", timeout_s=10):
+            seen.append(m.steps)
+            if m.steps >= 3:
+                return
+
+    t = threading.Thread(target=watch)
+    t.start()
+    wait_for(lambda: seen, what="first watch message")
+    client.push(batch("watch-dev", 2), wait_for_step=True)
+    client.push(batch("watch-dev", 3), wait_for_step=True)
+    t.join(10)
+    assert seen[0] == 1 and seen[-1] == 3
+
+
+# -- Zenoh -----------------------------------------------------------------------------------
+
+
+def test_zenoh_ingestion_map_updates_and_queries(service, client, scans):
+    import zenoh
+
+    updates = []
+    session = zenoh.open(zenoh_config("peer", connect=[service.endpoint]))
+    sub = session.declare_subscriber(
+        "radarmap/v1/ue/zen-dev/map",
+        lambda s: updates.append(types_pb2.DeviceMap.FromString(s.payload.to_bytes()).last_seq),
+    )
+    try:
+        with UePublisher("zen-dev", connect=[service.endpoint]) as pub:
+            time.sleep(0.5)
+            for s in scans[:40]:
+                pub.publish_scan(s.ue_xy, s.detections)
+            wait_for(lambda: len(updates) == 40, what="40 map updates over Zenoh")
+            assert updates == list(range(1, 41))
+            m = pub.query_map()
+            assert m is not None and m.steps == 40 and m.view == types_pb2.MAP_VIEW_FULL
+        assert client.get_map("zen-dev").steps == 40
+    finally:
+        sub.undeclare()
+        session.close()
+
+
+def test_bad_zenoh_samples_are_dropped_and_counted(service, client):
+    import zenoh
+
+    before = dict(client.stats().zenoh_dropped_by_reason)
+    session = zenoh.open(zenoh_config("peer", connect=[service.endpoint]))
+    try:
+        time.sleep(0.5)
+        put = session.put
+        block = {"congestion_control": zenoh.CongestionControl.BLOCK}
+        put("radarmap/v1/ue/zbad/detections", b"\xff\xff\xff not protobuf", **block)
+        put("radarmap/v1/ue/zbad/detections", batch("someone-else", 1).SerializeToString(), **block)
+        bad = batch("zbad", 1)
+        bad.detections[0].range_m = 0.0
+        put("radarmap/v1/ue/zbad/detections", bad.SerializeToString(), **block)
+        put("radarmap/v1/ue/zbad/detections", batch("zbad", 3).SerializeToString(), **block)
+        put("radarmap/v1/ue/zbad/detections", batch("zbad", 2).SerializeToString(), **block)
+
+        def dropped(reason):
+            return client.stats().zenoh_dropped_by_reason.get(reason, 0) - before.get(reason, 0)
+
+        wait_for(lambda: dropped("stale_seq") == 1, what="stale seq drop")
+        assert dropped("decode") == 1 and dropped("key_mismatch") == 1
+        assert dropped("invalid") == 1
+        assert code_of(lambda: client.get_map("someone-else"))[0] == grpc.StatusCode.NOT_FOUND
+        assert client.get_map("zbad").steps == 1
+    finally:
+        session.close()
+
+
+# -- graceful shutdown -----------------------------------------------------------------------
+
+def test_sigterm_applies_accepted_batches_before_exit(scans):
+    grpc_port = free_port()
+    env = dict(
+        os.environ,
+        RADARMAP_GRPC_ADDRESS=f"127.0.0.1:{grpc_port}",
+        RADARMAP_ZENOH_MODE="off",
+        RADARMAP_BATCH_LINGER_MS="0",
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "radarmap.cli", "serve"],
+        env=env,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        with RadarmapClient(f"127.0.0.1:{grpc_port}") as c:
+            c.wait_ready(20)
+            rng = np.random.default_rng(1)
+            batches = []
+            for k in range(400):  # 30 detections each: steps take a while
+                dets = np.column_stack([rng.uniform(1, 8, 30), rng.uniform(-3, 3, 30)])
+                batches.append(make_batch(f"term-{k % 4}", k // 4 + 1, (60 + 0.02 * k, 36), dets))
+            assert c.stream(batches).accepted == 400
+            pending = c.stats().pending_batches
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    logs = [json.loads(line) for line in err.splitlines() if line.startswith("{")]
+    stopped = [r for r in logs if r["msg"] == "stopped"]
+    assert stopped and stopped[0]["accepted"] == stopped[0]["applied"] == 400, err
+    assert any(r["msg"] == "draining" for r in logs)
+    assert pending >= 0
