@@ -103,15 +103,24 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         Path(args.out), scenario, args.runs, args.seed, steps, _progress(not args.quiet)
     )
     print((Path(args.out) / "results.md").read_text(), end="")
-    print(f"wrote {args.out}/fig3_maps.png, fig4_sampling.png, fig5_per_sample.png, results.*")
+    print(f"wrote {args.out}/fig3_maps_*.png, fig4_sampling.png, fig5_per_sample_*.png, results.*")
     return 0 if doc["table"] else 1
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    args.scenario, args.step, args.runs, args.seed = "corridor", 0.1, 1, 0
-    args.preset, args.jacobian, args.merge_threshold = "paper", "exact", None
-    args.detection_probability, args.clutter_rate = 1.0, 0.0
-    return _cmd_simulate(args)
+    """The main job: the corridor offline (metrics, map figure), then the service with UEs."""
+    out = Path(args.out)
+    simulate = build_parser().parse_args(
+        ["simulate", "corridor", "--step", "0.1", "--preset", args.preset,
+         "--out", str(out / "simulate")] + (["--quiet"] if args.quiet else [])
+    )  # fmt: skip
+    code = _cmd_simulate(simulate)
+    if code != 0 or args.offline_only:
+        return code
+    service = build_parser().parse_args(
+        ["service-demo", "--out", str(out / "service")] + (["--quiet"] if args.quiet else [])
+    )
+    return service.func(service)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -164,8 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
         "reproduce",
         help="the paper's Fig. 3, 4 and 5 and their table (single-bounce model)",
         description="Run the paper's single-bounce study at several sampling intervals, for "
-        "each filter preset (paper, matched, tuned), and write fig3_maps.png, "
-        "fig4_sampling.png, fig5_per_sample.png, results.json and results.md.",
+        "each filter preset (paper, matched, tuned), and write fig3_maps_PRESET.png, "
+        "fig4_sampling.png, fig5_per_sample_PRESET.png (PRESET: paper, tuned), results.json "
+        "and results.md.",
     )
     rep.add_argument("--scenario", default="corridor", help="scenario (default: corridor)")
     rep.add_argument("--runs", type=int, default=100, metavar="N", help="runs per setting")
@@ -175,8 +185,17 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--quiet", action="store_true")
     rep.set_defaults(func=_cmd_reproduce)
 
-    demo = sub.add_parser("demo", help="the built-in corridor end to end, one run at 0.1 m")
+    demo = sub.add_parser(
+        "demo",
+        help="the main job: the corridor mapped offline, then live through the service",
+        description="Map the built-in corridor offline (one run at 0.1 m: metrics.json, "
+        "estimates.jsonl, map.png in DIR/simulate), then start the mapping service, stream "
+        "three simulated UEs into it over Zenoh and fetch their maps with the SDK "
+        "(map_<device>.png and summary.md in DIR/service).",
+    )
     demo.add_argument("--out", default="out/demo", metavar="DIR")
+    demo.add_argument("--preset", choices=sorted(PRESETS), default="tuned")
+    demo.add_argument("--offline-only", action="store_true", help="skip the service part")
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(func=_cmd_demo)
     register_frontend(sub)

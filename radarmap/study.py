@@ -20,6 +20,7 @@ from radarmap.scenario import Scenario
 from radarmap.simulate import RunResult, monte_carlo, summarize
 
 PRESETS = {"paper": PhdConfig.paper, "matched": PhdConfig.matched, "tuned": PhdConfig.tuned}
+FIGURE_PRESETS = ("paper", "tuned")  # the presets drawn in Fig. 3 and Fig. 5
 
 
 def filter_config(preset: str, **overrides: object) -> PhdConfig:
@@ -91,13 +92,13 @@ def reproduce_paper(
 ) -> dict:
     """The paper's Fig. 3, 4 and 5 on the single-bounce model, for every filter preset.
 
-    Writes fig3_maps.png, fig4_sampling.png, fig5_per_sample.png, results.json and a Markdown
-    table results.md under ``out``.
+    Writes fig3_maps_{paper,tuned}.png, fig4_sampling.png, fig5_per_sample_{paper,tuned}.png,
+    results.json and a Markdown table results.md under ``out``.
     """
     out.mkdir(parents=True, exist_ok=True)
     model = SingleBounceModel()
     table: dict = {}
-    panels = []
+    panels: dict[str, list] = {}
     sweep: dict[str, dict[str, tuple[list, list, list]]] = {"GOSPA": {}, "RMSE [m]": {}}
     for preset in PRESETS:
         config = filter_config(preset)
@@ -114,9 +115,11 @@ def reproduce_paper(
                     lines[0].append(ci.mean)
                     lines[1].append(ci.low)
                     lines[2].append(ci.high)
-            if preset == "paper":
+            if preset in FIGURE_PRESETS:
                 track = np.array([s.ue_xy for s in results[0].scans])
-                panels.append((f"{step_m * 100:g} cm sampling", track, results[0].map))
+                panels.setdefault(preset, []).append(
+                    (f"{preset}: {step_m * 100:g} cm sampling", track, results[0].map)
+                )
                 if step_m == min(step_sizes_m):
                     series = {
                         "GOSPA": mean_ci_per_step(
@@ -127,11 +130,12 @@ def reproduce_paper(
                         ),
                     }
                     save_per_step_figure(
-                        out / "fig5_per_sample.png",
+                        out / f"fig5_per_sample_{preset}.png",
                         series,
-                        f"{runs} runs, {step_m * 100:g} cm sampling, paper's parameters",
+                        f"{runs} runs, {step_m * 100:g} cm sampling, preset {preset}",
                     )
-    save_maps_figure(out / "fig3_maps.png", scenario, panels)
+    for preset, preset_panels in panels.items():
+        save_maps_figure(out / f"fig3_maps_{preset}.png", scenario, preset_panels)
     save_sweep_figure(out / "fig4_sampling.png", list(step_sizes_m), sweep)
     results_doc = {"scenario": scenario.name, "runs": runs, "seed": seed, "table": table}
     (out / "results.json").write_text(json.dumps(results_doc, indent=2) + "\n")

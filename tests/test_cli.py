@@ -115,5 +115,7 @@ def test_reproduce_writes_the_paper_figures(tmp_path: Path) -> None:
     assert set(doc["table"]) == {
         f"{p}/{s}" for p in ("paper", "matched", "tuned") for s in ("2", "1")
     }
-    for name in ("fig3_maps.png", "fig4_sampling.png", "fig5_per_sample.png", "results.md"):
+    names = ["fig3_maps_paper.png", "fig3_maps_tuned.png", "fig4_sampling.png"]
+    names += ["fig5_per_sample_paper.png", "fig5_per_sample_tuned.png", "results.md"]
+    for name in names:
         assert (out / name).stat().st_size > 500
