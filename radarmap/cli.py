@@ -9,12 +9,13 @@ from pathlib import Path
 from tqdm import tqdm
 
 from radarmap.filter import PhdConfig
+from radarmap.filter.config import PRESETS, preset_config
 from radarmap.frontend_cli import register as register_frontend
 from radarmap.measurement import SingleBounceModel
 from radarmap.scenario import ScenarioError, builtin_scenarios, load_scenario
 from radarmap.service_cli import register as register_service
 from radarmap.simulate import RunResult, monte_carlo
-from radarmap.study import PRESETS, filter_config, reproduce_paper, write_simulation
+from radarmap.study import reproduce_paper, write_simulation
 
 DESCRIPTION = """\
 radarmap maps walls (specular reflectors) and point scatterers from the range-azimuth
@@ -66,7 +67,7 @@ def _config_from_args(args: argparse.Namespace) -> PhdConfig:
     overrides: dict = {"reflector_jacobian": args.jacobian}
     if args.merge_threshold is not None:
         overrides["merge_threshold"] = args.merge_threshold
-    return filter_config(args.preset, **overrides)
+    return preset_config(args.preset, **overrides)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -118,7 +119,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if code != 0 or args.offline_only:
         return code
     service = build_parser().parse_args(
-        ["service-demo", "--out", str(out / "service")] + (["--quiet"] if args.quiet else [])
+        ["service-demo", "--out", str(out / "service"), "--filter-preset", args.preset]
+        + (["--quiet"] if args.quiet else [])
     )
     return service.func(service)
 

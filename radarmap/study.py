@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from radarmap.filter import PhdConfig
+from radarmap.filter.config import PRESETS, preset_config
 from radarmap.measurement import SingleBounceModel
 from radarmap.metrics import mean_ci, mean_ci_per_step
 from radarmap.plotting import (
@@ -19,19 +19,7 @@ from radarmap.plotting import (
 from radarmap.scenario import Scenario
 from radarmap.simulate import RunResult, monte_carlo, summarize
 
-PRESETS = {"paper": PhdConfig.paper, "matched": PhdConfig.matched, "tuned": PhdConfig.tuned}
 FIGURE_PRESETS = ("paper", "tuned")  # the presets drawn in Fig. 3 and Fig. 5
-
-
-def filter_config(preset: str, **overrides: object) -> PhdConfig:
-    """The filter parameters of a preset (see :class:`PhdConfig`), with overrides.
-
-    ``paper``: the paper's values, which it also ran on the single-bounce data (the default);
-    ``matched``: the same with the data's own noise covariance; ``tuned``: radarmap's settings.
-    """
-    if preset not in PRESETS:
-        raise ValueError(f"preset: must be one of {sorted(PRESETS)}, got {preset!r}")
-    return PRESETS[preset](**overrides)
 
 
 def write_estimates(path: Path, results: list[RunResult]) -> None:
@@ -101,7 +89,7 @@ def reproduce_paper(
     panels: dict[str, list] = {}
     sweep: dict[str, dict[str, tuple[list, list, list]]] = {"GOSPA": {}, "RMSE [m]": {}}
     for preset in PRESETS:
-        config = filter_config(preset)
+        config = preset_config(preset)
         for step_m in step_sizes_m:
             label = f"{preset}, {step_m:g} m"
             on_run = progress(label, runs) if progress else None

@@ -6,6 +6,8 @@ import argparse
 import os
 from dataclasses import dataclass, field, fields
 
+from radarmap.filter.config import PRESETS
+
 BACKENDS = ("numpy", "warp")
 ZENOH_MODES = ("peer", "client", "off")
 
@@ -39,6 +41,7 @@ class ServiceConfig:
     zenoh_publish_maps: bool = True
     zenoh_map_congestion: str = "drop"  # drop: latest-wins map updates; block: never lose one
     backend: str = "numpy"
+    filter_preset: str = "paper"
     auto_create: bool = True
     history_steps: int = 2000
     max_pending_per_device: int = 4096
@@ -55,6 +58,10 @@ class ServiceConfig:
             raise ValueError(f"zenoh_mode: must be one of {ZENOH_MODES}, got {self.zenoh_mode!r}")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend: must be one of {BACKENDS}, got {self.backend!r}")
+        if self.filter_preset not in PRESETS:
+            raise ValueError(
+                f"filter_preset: must be one of {sorted(PRESETS)}, got {self.filter_preset!r}"
+            )
         if self.zenoh_map_congestion not in ("drop", "block"):
             raise ValueError("zenoh_map_congestion: must be 'drop' or 'block'")
         for name in (
@@ -82,6 +89,8 @@ _HELP = {
     "zenoh_publish_maps": "publish each device's map updates on radarmap/v1/ue/{id}/map",
     "zenoh_map_congestion": "congestion control of map updates: drop (latest wins) or block",
     "backend": "batched filter stepper: numpy (reference) or warp (radarmap.kernels)",
+    "filter_preset": "filter parameters of devices created without a config: paper, matched "
+    "or tuned (see radarmap.filter.PhdConfig)",
     "auto_create": "create unknown devices with the default config on their first batch",
     "history_steps": "per-device landmark history kept for post-processing (steps)",
     "max_pending_per_device": "accepted-but-unapplied batches per device before RESOURCE_EXHAUSTED",

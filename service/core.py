@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from radarmap.filter import FilterState, NumpyBatchStepper, PhdConfig
+from radarmap.filter.config import preset_config
 from radarmap.landmark import LandmarkType
 from radarmap.mapping import LandmarkEstimates, OnlineMap, extract_landmarks, postprocess
 from radarmap.service.config import ServiceConfig
@@ -269,7 +270,7 @@ class MappingCore:
     ) -> None:
         self.config = config
         self.stepper_factory = stepper_factory or make_stepper_factory(config.backend)
-        self.default_config = default_config or PhdConfig()
+        self.default_config = default_config or preset_config(config.filter_preset)
         self.devices: dict[str, Device] = {}
         self.stats = Stats()
         self.accepting = True

@@ -117,3 +117,13 @@ class PhdConfig:
             raise ValueError(
                 f"reflector_jacobian: must be 'exact' or 'paper', got {self.reflector_jacobian!r}"
             )
+
+
+PRESETS = {"paper": PhdConfig.paper, "matched": PhdConfig.matched, "tuned": PhdConfig.tuned}
+
+
+def preset_config(preset: str, **overrides: object) -> PhdConfig:
+    """The parameters of a named preset (``paper``, ``matched``, ``tuned``), with overrides."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset: must be one of {sorted(PRESETS)}, got {preset!r}")
+    return PRESETS[preset](**overrides)

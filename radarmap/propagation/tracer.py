@@ -106,7 +106,7 @@ class TracerConfig:
     scatterer_rcs_m2: float = 0.1
     edge_rcs_m2: float = 1e-3
     diffraction: bool = True
-    dihedral_returns: bool = True
+    dihedral_returns: bool = False
     ue_z_m: float = 0.0
 
     def __post_init__(self) -> None:
