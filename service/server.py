@@ -95,9 +95,13 @@ class Service:
         )
 
     def request_stop(self) -> None:
-        """Thread-safe: begin the graceful shutdown."""
-        if self.loop is not None and self._stop is not None:
+        """Thread-safe and idempotent: begin the graceful shutdown (a no-op once stopped)."""
+        if self.loop is None or self._stop is None or self.loop.is_closed():
+            return
+        try:
             self.loop.call_soon_threadsafe(self._stop.set)
+        except RuntimeError:  # the loop closed between the check and the call: already stopped
+            return
 
     async def wait_stopped(self) -> None:
         assert self._stop is not None

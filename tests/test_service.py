@@ -389,6 +389,7 @@ def test_bad_zenoh_samples_are_dropped_and_counted(service, client):
 
 # -- graceful shutdown -----------------------------------------------------------------------
 
+
 def test_sigterm_applies_accepted_batches_before_exit(scans):
     grpc_port = free_port()
     env = dict(

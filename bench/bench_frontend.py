@@ -1,0 +1,147 @@
+"""Benchmark of the radar front end: one full sweep (180 beams x 14 symbols x 3168 subcarriers)
+correlated (Warp kernel) and detected, plus the single-path detection accuracy.
+
+    python bench/bench_frontend.py --device cuda:0 --out DIR   # or --device cpu
+
+Timings (median of ``--repeats``): ``correlate_device_s`` the two kernel launches on data
+already on the device (synchronised); ``correlate_total_s`` including the host -> device copy
+of ``y`` and ``x`` and the copy back; ``detect_s`` the detector (numpy, host);
+``sweep_s`` = correlate_total + detect. Bytes moved by launch 1: ``y`` and ``x`` complex64
+(2 x 63.9 MB) read plus ``Hhat`` written; the floor at 3.35 TB/s (H100 SXM HBM3) is reported.
+Writes ``DIR/bench_frontend.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import warp as wp  # noqa: E402
+
+try:
+    import radarmap.kernels.correlation  # noqa: F401
+except ImportError:  # the repo root on sys.path but the package not installed: map kernels/
+    spec = importlib.util.spec_from_file_location(
+        "radarmap.kernels",
+        ROOT / "kernels" / "__init__.py",
+        submodule_search_locations=[str(ROOT / "kernels")],
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["radarmap.kernels"] = module
+    spec.loader.exec_module(module)
+
+from radarmap.kernels.correlation import _as_vec2, correlate_warp, correlation_kernels  # noqa: E402
+from radarmap.propagation import PathSet  # noqa: E402
+from radarmap.radar import Frontend, RadarConfig, single_path_accuracy, wall_echo  # noqa: E402
+from radarmap.radar.correlation import correlate_numpy  # noqa: E402
+from radarmap.radar.detection import Detector  # noqa: E402
+from radarmap.radar.synthesis import synthesize_sweep  # noqa: E402
+
+HBM_BYTES_PER_S = 3.35e12
+
+
+def _median_time(fn, repeats: int, sync: str | None = None) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        if sync is not None:
+            wp.synchronize_device(sync)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--out", default="out/bench")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--trials", type=int, default=20, help="single-path accuracy trials")
+    args = ap.parse_args()
+    wp.config.quiet = True
+    wp.init()
+    cfg = RadarConfig()
+    rng = np.random.default_rng(0)
+    paths = PathSet.concat([wall_echo(1.5, 0.3), wall_echo(4.2, -2.0), wall_echo(7.7, 2.4)])
+    t0 = time.perf_counter()
+    sweep = synthesize_sweep(paths, cfg, rng)
+    synth_s = time.perf_counter() - t0
+    detector = Detector(cfg)
+    dev = args.device
+
+    # Warm-up (kernel compilation) and agreement with the numpy twin.
+    h, r = correlate_warp(sweep.y, sweep.x, cfg.window_weights, cfg.n_fft, cfg.n_bins, dev)
+    _, r_np = correlate_numpy(sweep.y, sweep.x, cfg.window_weights, cfg.n_fft, cfg.n_bins)
+    rel_err = float(np.max(np.abs(r - r_np)) / np.max(np.abs(r_np)))
+
+    total_s = _median_time(
+        lambda: correlate_warp(sweep.y, sweep.x, cfg.window_weights, cfg.n_fft, cfg.n_bins, dev),
+        args.repeats,
+    )
+    # Device-resident data: only the two launches.
+    est_k, prof_k = correlation_kernels(False)
+    y_d, x_d = _as_vec2(sweep.y, np.float32, dev), _as_vec2(sweep.x, np.float32, dev)
+    n_b, _, n_sub = y_d.shape
+    h_d = wp.empty((n_b, n_sub), dtype=wp.vec2f, device=dev)
+    r_d = wp.empty((n_b, cfg.n_bins), dtype=wp.vec2f, device=dev)
+    w_d = wp.array(cfg.window_weights.astype(np.float32), dtype=wp.float32, device=dev)
+    tw = np.exp(2j * np.pi * np.arange(cfg.n_fft) / cfg.n_fft).astype(np.complex64)
+    tw_d = _as_vec2(tw, np.float32, dev)
+    inv = np.float32(1.0 / cfg.window_weights.sum())
+
+    def launches() -> None:
+        wp.launch(est_k, dim=(n_b, n_sub), inputs=[y_d, x_d, h_d], device=dev)
+        wp.launch(prof_k, dim=(n_b, cfg.n_bins), inputs=[h_d, w_d, tw_d, inv, r_d], device=dev)
+
+    launches()
+    wp.synchronize_device(dev)
+    device_s = _median_time(launches, max(args.repeats, 20), sync=dev)
+
+    def est_only() -> None:
+        wp.launch(est_k, dim=(n_b, n_sub), inputs=[y_d, x_d, h_d], device=dev)
+
+    est_s = _median_time(est_only, max(args.repeats, 20), sync=dev)
+    detect_s = _median_time(lambda: detector.detect(h, r), args.repeats)
+    dets = detector.detect(h, r)
+
+    bytes_moved = sweep.y.nbytes + sweep.x.nbytes + h.nbytes
+    rep = single_path_accuracy(Frontend(cfg, detector, "warp", dev), args.trials, seed=1)
+    low = Frontend(RadarConfig(tx_power_dbm=-37.0), backend="warp", device=dev)
+    rep_low = single_path_accuracy(low, max(args.trials // 2, 1), seed=2)
+    out = {
+        "device": dev,
+        "warp_device_name": str(wp.get_device(dev).name),
+        "sweep_shape": list(sweep.y.shape),
+        "range_bins": cfg.n_bins,
+        "synthesis_s": synth_s,
+        "correlate_device_s": device_s,
+        "channel_estimate_launch_s": est_s,
+        "correlate_total_s": total_s,
+        "detect_s": detect_s,
+        "sweep_s": total_s + detect_s,
+        "bytes_moved_launch1": bytes_moved,
+        "bandwidth_floor_s_at_3.35TBps": bytes_moved / HBM_BYTES_PER_S,
+        "achieved_bandwidth_launch1_GBps": bytes_moved / est_s / 1e9,
+        "kernel_vs_numpy_rel_err": rel_err,
+        "detections": dets.z.tolist(),
+        "accuracy_documented_snr": rep.to_dict(),
+        "accuracy_minus_60dB_tx": rep_low.to_dict(),
+    }
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "bench_frontend.json").write_text(json.dumps(out, indent=2) + "\n")
+    print(json.dumps({k: v for k, v in out.items() if k != "detections"}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
