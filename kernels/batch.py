@@ -21,23 +21,7 @@ from radarmap.filter.config import PhdConfig
 from radarmap.filter.mixture import GaussianMixture
 from radarmap.filter.phd import FilterState, StepResult, as_inputs
 from radarmap.kernels import phd_kernels as K  # noqa: N812
-
-_initialised = False
-
-
-def init_warp() -> None:
-    """Initialise Warp once, quietly (called lazily by every entry point)."""
-    global _initialised
-    if not _initialised:
-        wp.config.log_level = wp.LOG_WARNING
-        wp.init()
-        _initialised = True
-
-
-def default_device() -> str:
-    """ "cuda:0" when a CUDA device exists, else "cpu"."""
-    init_warp()
-    return "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
+from radarmap.kernels.runtime import default_device, init_warp
 
 
 def _up(x: np.ndarray, dtype: type, device: str) -> wp.array:

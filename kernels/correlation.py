@@ -21,6 +21,8 @@ import functools
 import numpy as np
 import warp as wp
 
+from radarmap.kernels.runtime import init_warp
+
 __all__ = ["correlate_warp", "correlation_kernels"]
 
 
@@ -94,6 +96,7 @@ def correlate_warp(
     numpy inputs are copied to ``device`` (on the CPU device the arrays are wrapped, not
     copied, when already contiguous); the results come back as numpy complex arrays.
     """
+    init_warp()
     double = (
         np.asarray(y[:1, :1, :1]).dtype == np.complex128
         if isinstance(y, np.ndarray)

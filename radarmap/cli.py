@@ -4,6 +4,7 @@ import argparse
 import json
 import sys
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 
 from tqdm import tqdm
@@ -11,10 +12,12 @@ from tqdm import tqdm
 from radarmap.filter import PhdConfig
 from radarmap.filter.config import PRESETS, preset_config
 from radarmap.frontend_cli import register as register_frontend
+from radarmap.frontend_cli import scenario_from_paths, sensed_scans, trace_scenario
 from radarmap.measurement import SingleBounceModel
-from radarmap.scenario import ScenarioError, builtin_scenarios, load_scenario
+from radarmap.propagation import PathsFormatError, load_paths
+from radarmap.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario
 from radarmap.service_cli import register as register_service
-from radarmap.simulate import RunResult, monte_carlo
+from radarmap.simulate import RunResult, ScanSource, monte_carlo, single_bounce_source
 from radarmap.study import reproduce_paper, write_simulation
 
 DESCRIPTION = """\
@@ -70,18 +73,48 @@ def _config_from_args(args: argparse.Namespace) -> PhdConfig:
     return preset_config(args.preset, **overrides)
 
 
-def _cmd_simulate(args: argparse.Namespace) -> int:
+def is_paths_file(source: str) -> bool:
+    """Whether ``source`` names a multipath (paths JSON) file rather than a scenario."""
+    path = Path(source)
+    if not path.is_file():
+        return False
+    if path.name.endswith((".xz", ".gz")):
+        return True
+    try:
+        return "positions" in json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+
+
+def _scan_source(args: argparse.Namespace) -> tuple[Scenario, ScanSource, float, str]:
+    """The truth scenario, the runs' scan source, the sampling interval and the model's name.
+
+    A paths file is sensed as given (its ``scene`` is the truth); a scenario is sampled with
+    the single-bounce model or ray traced once and sensed per run (IQ noise per seed).
+    """
+    if is_paths_file(args.scenario):
+        doc = load_paths(args.scenario)
+        scenario = scenario_from_paths(doc, Path(args.scenario).name.split(".")[0])
+        return scenario, partial(sensed_scans, doc, scenario), scenario.step_m, "paths"
     scenario = load_scenario(args.scenario)
     step_m = args.step if args.step is not None else scenario.step_m
-    config = _config_from_args(args)
+    if args.model == "raytrace":
+        doc = trace_scenario(scenario, step_m)
+        return scenario, partial(sensed_scans, doc, scenario), step_m, "raytrace"
     model = SingleBounceModel(
         detection_probability=args.detection_probability, clutter_rate=args.clutter_rate
     )
+    return scenario, single_bounce_source(scenario, model, step_m), step_m, "single-bounce"
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    scenario, source, step_m, model_name = _scan_source(args)
+    config = _config_from_args(args)
     on_run = _progress(not args.quiet)(f"{scenario.name} @ {step_m:g} m", args.runs)
-    results = monte_carlo(scenario, step_m, args.runs, args.seed, model, config, on_run)
+    results = monte_carlo(scenario, source, args.runs, args.seed, config, on_run)
     extra = {
         "seed": args.seed,
-        "model": "single-bounce",
+        "model": model_name,
         "preset": args.preset,
         "merge_threshold": config.merge_threshold,
         "jacobian": args.jacobian,
@@ -141,7 +174,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument(
         "scenario",
-        help=f"a scenario JSON file or a built-in name ({', '.join(builtin_scenarios())})",
+        help=f"a scenario JSON file, a built-in name ({', '.join(builtin_scenarios())}), or a "
+        "paths (multipath) JSON file, whose scene is then the truth",
+    )
+    sim.add_argument(
+        "--model",
+        choices=["single-bounce", "raytrace"],
+        default="single-bounce",
+        help="measurements of a scenario: the paper's simplified single-bounce model "
+        "(default) or the full chain: ray tracing, IQ synthesis, correlation, detection",
     )
     sim.add_argument(
         "--step",
@@ -215,7 +256,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--step: must be > 0")
     try:
         return args.func(args)
-    except (ScenarioError, ValueError) as exc:
+    except (ScenarioError, PathsFormatError, ValueError) as exc:
         print(f"radarmap: error: {exc}", file=sys.stderr)
         return 2
 

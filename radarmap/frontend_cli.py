@@ -49,6 +49,7 @@ __all__ = [
     "scans_from_paths",
     "scenario_from_paths",
     "sense_paths",
+    "sensed_scans",
     "trace_scenario",
     "write_detections",
 ]
@@ -125,7 +126,13 @@ def raytrace_scans(
     frontend: Frontend | None = None,
 ) -> list[Scan]:
     """Trace + sense along the scenario's track; the truth is the single-bounce visibility."""
-    doc = trace_scenario(scenario, step_m, tracer)
+    return sensed_scans(trace_scenario(scenario, step_m, tracer), scenario, seed, frontend)
+
+
+def sensed_scans(
+    doc: PathsDocument, scenario: Scenario, seed: int, frontend: Frontend | None = None
+) -> list[Scan]:
+    """Sense every position of ``doc`` (IQ noise from ``seed``); truth from ``scenario``."""
     dets = sense_paths(doc, seed, frontend)
     model = SingleBounceModel()
     ue = doc.ue[:, :2]
@@ -162,13 +169,7 @@ def scans_from_paths(
 ) -> tuple[Scenario, list[Scan]]:
     """Sense every position of ``doc``; the truth is its scene (:func:`scenario_from_paths`)."""
     scenario = scenario_from_paths(doc, name)
-    dets = sense_paths(doc, seed, frontend)
-    model = SingleBounceModel()
-    ue = doc.ue[:, :2]
-    scans = [
-        _scan(k, ue[k], d, model.visible_landmarks(scenario, ue[k])) for k, d in enumerate(dets)
-    ]
-    return scenario, scans
+    return scenario, sensed_scans(doc, scenario, seed, frontend)
 
 
 def write_detections(path: Path, ue: np.ndarray, dets: list[Detections]) -> None:

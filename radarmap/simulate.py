@@ -71,6 +71,14 @@ def evaluate_run(
     )
 
 
+ScanSource = Callable[[int], list[Scan]]  # seed -> the scans of one run
+
+
+def single_bounce_source(scenario: Scenario, model: SingleBounceModel, step_m: float) -> ScanSource:
+    """Runs of the single-bounce model along the scenario's track, sampled every ``step_m``."""
+    return lambda seed: simulate_scans(scenario, model, np.random.default_rng(seed), step_m)
+
+
 def run_once(
     scenario: Scenario,
     step_m: float,
@@ -79,26 +87,25 @@ def run_once(
     seed: int,
     run: int = 0,
 ) -> RunResult:
-    """One Monte Carlo run with the single-bounce model; ``seed`` makes it reproducible."""
-    rng = np.random.default_rng(seed)
-    scans = simulate_scans(scenario, model, rng, step_m)
+    """One run with the single-bounce model; ``seed`` makes it reproducible."""
+    scans = single_bounce_source(scenario, model, step_m)(seed)
     return evaluate_run(run, seed, scenario, scans, config)
 
 
 def monte_carlo(
     scenario: Scenario,
-    step_m: float,
+    source: ScanSource,
     runs: int,
     seed: int,
-    model: SingleBounceModel,
     config: PhdConfig,
     on_run: Callable[[RunResult], None] | None = None,
 ) -> list[RunResult]:
-    """``runs`` independent runs; run r uses the seed sequence spawned from ``seed`` at r."""
+    """``runs`` independent runs of ``source``; run r's seed is the r-th spawn of ``seed``."""
     children = np.random.SeedSequence(seed).spawn(runs)
     results = []
     for r, child in enumerate(children):
-        result = run_once(scenario, step_m, model, config, int(child.generate_state(1)[0]), r)
+        run_seed = int(child.generate_state(1)[0])
+        result = evaluate_run(r, run_seed, scenario, source(run_seed), config)
         if on_run is not None:
             on_run(result)
         results.append(result)

@@ -17,7 +17,7 @@ from radarmap.plotting import (
     save_sweep_figure,
 )
 from radarmap.scenario import Scenario
-from radarmap.simulate import RunResult, monte_carlo, summarize
+from radarmap.simulate import RunResult, monte_carlo, single_bounce_source, summarize
 
 FIGURE_PRESETS = ("paper", "tuned")  # the presets drawn in Fig. 3 and Fig. 5
 
@@ -93,7 +93,8 @@ def reproduce_paper(
         for step_m in step_sizes_m:
             label = f"{preset}, {step_m:g} m"
             on_run = progress(label, runs) if progress else None
-            results = monte_carlo(scenario, step_m, runs, seed, model, config, on_run)
+            source = single_bounce_source(scenario, model, step_m)
+            results = monte_carlo(scenario, source, runs, seed, config, on_run)
             table[f"{preset}/{step_m:g}"] = {"preset": preset, **summarize(results, step_m)}
             for variant in ("postprocessed", "online"):
                 gospa_runs = mean_ci([np.mean(getattr(r, variant).gospa) for r in results])

@@ -119,3 +119,46 @@ def test_reproduce_writes_the_paper_figures(tmp_path: Path) -> None:
     names += ["fig5_per_sample_paper.png", "fig5_per_sample_tuned.png", "results.md"]
     for name in names:
         assert (out / name).stat().st_size > 500
+
+
+ROOM = {
+    "name": "room",
+    "walls": [[0, 0, 6, 0], [6, 0, 6, 4], [6, 4, 0, 4], [0, 4, 0, 0]],
+    "scatterers": [],
+    "trajectory": {"waypoints": [[1.5, 2.0], [4.5, 2.0]], "step_m": 0.5},
+    "max_range_m": 10.0,
+}
+
+
+def test_simulate_full_chain_and_from_a_paths_file(tmp_path: Path) -> None:
+    """--model raytrace runs trace + sense + map; a paths file in place of a scenario is sensed
+    as given, with its scene as the truth."""
+    scenario = tmp_path / "room.json"
+    scenario.write_text(json.dumps(ROOM))
+    out = tmp_path / "rt"
+    assert (
+        main(
+            [
+                "simulate",
+                str(scenario),
+                "--model",
+                "raytrace",
+                "--out",
+                str(out),
+                "--quiet",
+                "--preset",
+                "tuned",
+            ]
+        )
+        == 0
+    )
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["model"] == "raytrace" and metrics["steps"] == 7
+    assert metrics["rmse_mean_m"] < 0.1
+    paths = tmp_path / "paths.json"
+    assert main(["trace", str(scenario), "-o", str(paths)]) == 0
+    out2 = tmp_path / "from-paths"
+    assert main(["simulate", str(paths), "--out", str(out2), "--quiet", "--preset", "tuned"]) == 0
+    metrics2 = json.loads((out2 / "metrics.json").read_text())
+    assert metrics2["model"] == "paths" and metrics2["steps"] == 7
+    assert metrics2["rmse_mean_m"] == metrics["rmse_mean_m"]
