@@ -15,41 +15,20 @@ with inputs already on the device (the throughput path).
 
 import argparse
 import copy
-import importlib.util
 import json
 import statistics
-import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from benchlib import REPO, use_source_tree
 
-
-def _import_kernels():
-    """radarmap.kernels when installed, else the source tree's kernels/ registered as it."""
-    try:
-        import radarmap.kernels.batch  # noqa: F401
-    except ImportError:
-        spec = importlib.util.spec_from_file_location(
-            "radarmap.kernels",
-            REPO / "kernels" / "__init__.py",
-            submodule_search_locations=[str(REPO / "kernels")],
-        )
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["radarmap.kernels"] = module
-        spec.loader.exec_module(module)
-    from radarmap.kernels import batch, synthetic
-
-    return batch, synthetic
-
-
-kb, synthetic = _import_kernels()
-
+use_source_tree()
 import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
 
 from radarmap.filter.phd import NumpyBatchStepper  # noqa: E402
+from radarmap.kernels import batch as kb  # noqa: E402
+from radarmap.kernels import synthetic  # noqa: E402
 
 H100_BANDWIDTH = 3.35e12  # bytes/s, H100 SXM HBM3
 COMPONENT_BYTES = 8 + 16 + 32 + 4 + 8  # weight, mean, cov, type (int32), birth id
@@ -150,6 +129,8 @@ def main() -> None:
                         help="numpy times at most this many UEs, scaled to B")  # fmt: skip
     parser.add_argument("--cpu-max-batch", type=int, default=10_000,
                         help="largest batch also timed on the Warp CPU device")  # fmt: skip
+    parser.add_argument("--skip-cpu", action="store_true",
+                        help="no Warp CPU device (slimmed Warp on the GPU machine)")  # fmt: skip
     args = parser.parse_args()
     kb.init_warp()
     extra = [d for d in (args.device or []) if d != "cpu"]
@@ -157,24 +138,25 @@ def main() -> None:
     cases = [(1, 50, 30), (100, 50, 30), (10_000, 50, 30)]
     sweep = [(100, J, 30) for J in (10, 200)] + [(100, 50, M) for M in (10, 100)]
     for B, J, M in cases + sweep:
-        devices = (["cpu"] if B <= args.cpu_max_batch else []) + extra
+        devices = (["cpu"] if B <= args.cpu_max_batch and not args.skip_cpu else []) + extra
         reps = 3 if B >= 10_000 else args.repeats
         row = bench_case(B, J, M, devices, reps, args.numpy_max)
         rows.append(row)
         print(json.dumps(row), flush=True)
-    overhead = {d: host_overhead(d, 20) for d in ["cpu", *extra]}
+    warp_devices = ([] if args.skip_cpu else ["cpu"]) + extra
+    overhead = {d: host_overhead(d, 20) for d in warp_devices}
 
     args.out.mkdir(parents=True, exist_ok=True)
     result = {
         "warp": wp.__version__,
-        "devices": {d: str(wp.get_device(d).name) for d in ["cpu", *extra]},
+        "devices": {d: str(wp.get_device(d).name) for d in warp_devices},
         "rows": rows,
         "host_overhead_s": overhead,
     }
     (args.out / "bench_filter_step.json").write_text(json.dumps(result, indent=2))
 
     print("\nUE-steps/s (time per step), J components and M detections per UE")
-    paths = ["numpy", "warp-list:cpu", "warp-device:cpu"]
+    paths = ["numpy"] + ([] if args.skip_cpu else ["warp-list:cpu", "warp-device:cpu"])
     for d in extra:
         paths += [f"warp-list:{d}", f"warp-device:{d}"]
     print(f"{'B':>6} {'J':>4} {'M':>4} " + " ".join(f"{p:>24}" for p in paths))

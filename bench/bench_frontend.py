@@ -14,32 +14,16 @@ Writes ``DIR/bench_frontend.json``.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import warp as wp
+from benchlib import use_source_tree
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-import warp as wp  # noqa: E402
-
-try:
-    import radarmap.kernels.correlation  # noqa: F401
-except ImportError:  # the repo root on sys.path but the package not installed: map kernels/
-    spec = importlib.util.spec_from_file_location(
-        "radarmap.kernels",
-        ROOT / "kernels" / "__init__.py",
-        submodule_search_locations=[str(ROOT / "kernels")],
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["radarmap.kernels"] = module
-    spec.loader.exec_module(module)
-
+use_source_tree()
 from radarmap.kernels.correlation import _as_vec2, correlate_warp, correlation_kernels  # noqa: E402
 from radarmap.propagation import PathSet  # noqa: E402
 from radarmap.radar import Frontend, RadarConfig, single_path_accuracy, wall_echo  # noqa: E402
