@@ -139,7 +139,7 @@ def main() -> None:
     sweep = [(100, J, 30) for J in (10, 200)] + [(100, 50, M) for M in (10, 100)]
     for B, J, M in cases + sweep:
         devices = (["cpu"] if B <= args.cpu_max_batch and not args.skip_cpu else []) + extra
-        reps = 3 if B >= 10_000 else args.repeats
+        reps = 3 if B >= 10_000 else (max(args.repeats, 200) if B == 1 else args.repeats)
         row = bench_case(B, J, M, devices, reps, args.numpy_max)
         rows.append(row)
         print(json.dumps(row), flush=True)
