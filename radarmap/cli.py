@@ -126,7 +126,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     summary["online_gospa_mean"] = metrics["online"]["gospa_mean"]
     summary["online_rmse_mean_m"] = metrics["online"]["rmse_mean_m"]
     print(json.dumps(summary))
-    print(f"wrote {args.out}/metrics.json, estimates.jsonl, maps.json, map.png, per_step.png")
+    print(
+        f"wrote {args.out}/metrics.json, estimates.jsonl, maps.json, landmarks.jsonl, map.png, "
+        "per_step.png"
+    )
     return 0
 
 
@@ -169,8 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Simulate detections along the scenario's UE track with the single-bounce "
         "model, run the EK-PHD filter, post-process the map and score it against the truth "
         "(GOSPA with c = 1 m, p = 2, alpha = 2; RMSE over assigned pairs). Writes "
-        "metrics.json, estimates.jsonl (one line per run and step), maps.json, map.png "
-        "and per_step.png into --out.",
+        "metrics.json, estimates.jsonl (one line per run and step), maps.json, "
+        "landmarks.jsonl (run 0's filter estimates per step), map.png and per_step.png "
+        "into --out.",
     )
     sim.add_argument(
         "scenario",

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from radarmap.filter.config import PRESETS, preset_config
+from radarmap.filter.config import preset_config
 from radarmap.measurement import SingleBounceModel
 from radarmap.metrics import mean_ci, mean_ci_per_step
 from radarmap.plotting import (
@@ -19,6 +19,7 @@ from radarmap.plotting import (
 from radarmap.scenario import Scenario
 from radarmap.simulate import RunResult, monte_carlo, single_bounce_source, summarize
 
+STUDY_PRESETS = ("paper", "matched", "tuned")  # the presets made for the single-bounce data
 FIGURE_PRESETS = ("paper", "tuned")  # the presets drawn in Fig. 3 and Fig. 5
 
 
@@ -44,13 +45,17 @@ def write_estimates(path: Path, results: list[RunResult]) -> None:
 def write_simulation(
     out: Path, scenario: Scenario, results: list[RunResult], step_m: float, extra: dict
 ) -> dict:
-    """metrics.json, estimates.jsonl, maps.json and the figures of one simulate run."""
+    """metrics.json, estimates.jsonl, maps.json, landmarks.jsonl (run 0's per-step filter
+    estimates: type, position, covariance, weight, birth id) and the figures."""
     out.mkdir(parents=True, exist_ok=True)
     metrics = {"scenario": scenario.name, **summarize(results, step_m), **extra}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     write_estimates(out / "estimates.jsonl", results)
     maps = [{"run": r.run, "seed": r.seed, **r.map.to_dict()} for r in results]
     (out / "maps.json").write_text(json.dumps(maps) + "\n")
+    with (out / "landmarks.jsonl").open("w") as f:  # run 0's filter output, every step
+        for est in results[0].history:
+            f.write(json.dumps(est.to_dict()) + "\n")
     first = results[0]
     track = np.array([s.ue_xy for s in first.scans])
     points = np.concatenate([detections_xy(s.ue_xy, s.detections) for s in first.scans])
@@ -88,7 +93,7 @@ def reproduce_paper(
     table: dict = {}
     panels: dict[str, list] = {}
     sweep: dict[str, dict[str, tuple[list, list, list]]] = {"GOSPA": {}, "RMSE [m]": {}}
-    for preset in PRESETS:
+    for preset in STUDY_PRESETS:
         config = preset_config(preset)
         for step_m in step_sizes_m:
             label = f"{preset}, {step_m:g} m"

@@ -41,6 +41,10 @@ def test_simulate_writes_metrics_estimates_and_figures(tmp_path: Path, capsys) -
     for landmark in (lm for x in lines for lm in x["landmarks"]):
         assert landmark["type"] in ("reflector", "scatterer")
         assert set(landmark) == {"type", "x", "y", "weight"}
+    filtered = [json.loads(x) for x in (out / "landmarks.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in filtered] == list(range(31))
+    entry = next(lm for x in filtered for lm in x["landmarks"])
+    assert set(entry) == {"type", "birth_id", "x", "y", "covariance", "weight"}
     maps = json.loads((out / "maps.json").read_text())
     assert len(maps) == 2 and maps[0]["walls"]
     assert (out / "map.png").stat().st_size > 10_000

@@ -271,6 +271,10 @@ def test_perpendicular_approach_tracks_the_wall_point() -> None:
     estimate = postprocess(history)
     assert len(estimate.landmarks) == 1
     assert np.linalg.norm(estimate.landmarks[0].xy[-1] - point[0]) < 0.05
+    # the data cannot tell a head-on wall from a point; the tuned rules call it a wall
+    tuned = postprocess(history, PhdConfig.tuned())
+    assert tuned.landmarks[0].type == LandmarkType.REFLECTOR
+    np.testing.assert_allclose(tuned.walls[0][[1, 3]], [6.0, 6.0], atol=0.05)
 
 
 def test_step_accepts_empty_detections_and_decays_weights() -> None:
