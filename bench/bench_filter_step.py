@@ -8,9 +8,10 @@ landmarks, M detections per UE of which ~80 % come from those landmarks. Every t
 starts from the same state (a copy made outside the clock). Times are medians over repeats
 after a warm-up, with wp.synchronize_device before each clock read.
 
-Paths: "numpy" = NumpyBatchStepper.step; "warp-list" = WarpBatchStepper.step (uploads the
-list of FilterState, downloads list[StepResult]); "warp-device" = DeviceMixtureBatch.step
-with inputs already on the device (the throughput path).
+Paths: "numpy" = NumpyBatchStepper.step; "numpy-vectorized" = VectorizedBatchStepper.step (all
+B UEs at once); "warp-list" = WarpBatchStepper.step (uploads the list of FilterState,
+downloads list[StepResult]); "warp-device" = DeviceMixtureBatch.step with inputs already on
+the device (the throughput path).
 """
 
 import argparse
@@ -27,6 +28,7 @@ import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
 
 from radarmap.filter.phd import NumpyBatchStepper  # noqa: E402
+from radarmap.filter.vectorized import VectorizedBatchStepper  # noqa: E402
 from radarmap.kernels import batch as kb  # noqa: E402
 from radarmap.kernels import synthetic  # noqa: E402
 
@@ -81,6 +83,11 @@ def bench_case(B: int, J: int, M: int, devices: list[str], repeats: int, numpy_m
         None,
     )
     row["numpy"] = {"step_s": t * B / sub, "timed_ues": sub}
+    vectorized = VectorizedBatchStepper()
+    t = median_time(
+        lambda s: vectorized.step(s, ue, dets), lambda: copy.deepcopy(states), repeats, None
+    )
+    row["numpy-vectorized"] = {"step_s": t}
     det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
     flat = np.concatenate(dets)
     for device in devices:
@@ -156,7 +163,8 @@ def main() -> None:
     (args.out / "bench_filter_step.json").write_text(json.dumps(result, indent=2))
 
     print("\nUE-steps/s (time per step), J components and M detections per UE")
-    paths = ["numpy"] + ([] if args.skip_cpu else ["warp-list:cpu", "warp-device:cpu"])
+    paths = ["numpy", "numpy-vectorized"]
+    paths += [] if args.skip_cpu else ["warp-list:cpu", "warp-device:cpu"]
     for d in extra:
         paths += [f"warp-list:{d}", f"warp-device:{d}"]
     print(f"{'B':>6} {'J':>4} {'M':>4} " + " ".join(f"{p:>24}" for p in paths))

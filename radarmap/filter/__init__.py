@@ -13,6 +13,7 @@ from radarmap.filter.phd import EKPHDFilter, FilterState, NumpyBatchStepper, Ste
 from radarmap.filter.predictor import PhdPredictor
 from radarmap.filter.reducer import MixtureReducer
 from radarmap.filter.updater import PhdUpdater, UpdateResult
+from radarmap.filter.vectorized import VectorizedBatchStepper
 
 __all__ = [
     "EKPHDFilter",
@@ -29,5 +30,6 @@ __all__ = [
     "ScattererTransition",
     "StepResult",
     "UpdateResult",
+    "VectorizedBatchStepper",
     "wrap_angle",
 ]

@@ -1,7 +1,7 @@
 """Measurement and transition models of the EK-PHD filter (Sec. III-B and III-C).
 
 All functions are vectorised over a leading component axis: ``means`` is (J, 2), ``covs`` is
-(J, 2, 2), the UE position is (2,).
+(J, 2, 2), and a UE position is (2,) or one row per component (J, 2) (many UEs at once).
 """
 
 import numpy as np
@@ -102,12 +102,12 @@ class ReflectorTransition:
         r = np.maximum(np.hypot(d[:, 0], d[:, 1]), _MIN_RANGE_M)
         u_check = d / r[:, None]
         u = np.stack([-u_check[:, 1], u_check[:, 0]], axis=1)
-        v = np.asarray(ue_xy, dtype=np.float64) - ue_prev_xy
-        t = u @ v
+        v = np.asarray(ue_xy, dtype=np.float64) - ue_prev_xy  # (2,) or (J, 2)
+        t = u[:, 0] * v[..., 0] + u[:, 1] * v[..., 1]
         predicted = means + t[:, None] * u
         F = np.eye(2) - (t / r)[:, None, None] * (u_check[:, :, None] * u[:, None, :])
         if self.jacobian == "exact":
-            along_normal = u_check @ v
+            along_normal = u_check[:, 0] * v[..., 0] + u_check[:, 1] * v[..., 1]
             F = F - (along_normal / r)[:, None, None] * (u[:, :, None] * u[:, None, :])
         return predicted, F
 
