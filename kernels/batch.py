@@ -19,7 +19,7 @@ import warp as wp
 
 from radarmap.filter.config import PhdConfig
 from radarmap.filter.mixture import GaussianMixture
-from radarmap.filter.phd import FilterState, StepResult, as_inputs
+from radarmap.filter.phd import FilterState, StepResult, batch_inputs
 from radarmap.kernels import phd_kernels as K  # noqa: N812
 from radarmap.kernels.runtime import default_device, init_warp
 
@@ -562,10 +562,7 @@ class WarpBatchStepper:
         detections: Sequence[np.ndarray],
     ) -> list[StepResult]:
         """Advance every state by one step: UE b is at ``ue_xy[b]`` with ``detections[b]``."""
-        ue_xy = np.asarray(ue_xy, dtype=np.float64).reshape(-1, 2)
-        if not (len(states) == len(ue_xy) == len(detections)):
-            raise ValueError("states, ue_xy and detections must have one entry per UE")
-        dets = [as_inputs(u, z)[1] for u, z in zip(ue_xy, detections, strict=True)]
+        ue_xy, dets = batch_inputs(states, ue_xy, detections)
         det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
         flat_dets = np.concatenate(dets) if dets else np.zeros((0, 2))
         batch = DeviceMixtureBatch.from_states(states, self.config, self.device)

@@ -54,6 +54,18 @@ def corridor_walk(
     return out
 
 
+def with_empty_ues(
+    steps: list[tuple[np.ndarray, list[np.ndarray]]],
+) -> list[tuple[np.ndarray, list[np.ndarray]]]:
+    """``steps`` (from :func:`corridor_walk`, >= 3 UEs) edited in place so that UE 1 never
+    detects anything (so never has components) and UE 2 detects nothing at odd steps."""
+    for k, (_, dets) in enumerate(steps):
+        dets[1] = np.zeros((0, 2))
+        if k % 2:
+            dets[2] = np.zeros((0, 2))
+    return steps
+
+
 def dense_batch(
     n_ues: int, n_components: int, n_detections: int, seed: int = 0
 ) -> tuple[list[FilterState], np.ndarray, list[np.ndarray]]:

@@ -14,7 +14,7 @@ from radarmap.filter.predictor import PhdPredictor
 from radarmap.filter.reducer import MixtureReducer
 from radarmap.filter.updater import PhdUpdater, component_terms, pair_likelihoods
 from radarmap.kernels import batch as kb
-from radarmap.kernels.synthetic import corridor_walk, dense_batch
+from radarmap.kernels.synthetic import corridor_walk, dense_batch, with_empty_ues
 
 DEVICE = "cpu"
 RTOL = 1e-9
@@ -285,12 +285,7 @@ def test_whole_step_corridor(config: PhdConfig) -> None:
 
 def test_whole_step_empty_ues() -> None:
     """UEs without components, without detections, or without both, beside normal ones."""
-    steps = corridor_walk(4, 4, seed=7)
-    for k, (_, dets) in enumerate(steps):
-        dets[1] = np.zeros((0, 2))  # never detects: never has components either
-        if k % 2:
-            dets[2] = np.zeros((0, 2))  # has components, sometimes no detections
-    run_both(PhdConfig(), steps)
+    run_both(PhdConfig(), with_empty_ues(corridor_walk(4, 4, seed=7)))
 
 
 def test_whole_step_single_ue() -> None:

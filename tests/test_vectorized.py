@@ -9,7 +9,7 @@ from radarmap.filter import VectorizedBatchStepper
 from radarmap.filter.config import PhdConfig
 from radarmap.filter.mixture import GaussianMixture
 from radarmap.filter.phd import FilterState, NumpyBatchStepper
-from radarmap.kernels.synthetic import corridor_walk, dense_batch
+from radarmap.kernels.synthetic import corridor_walk, dense_batch, with_empty_ues
 from radarmap.measurement import SingleBounceModel, simulate_scans
 from radarmap.scenario import load_scenario
 
@@ -88,12 +88,7 @@ def test_builtin_corridor_scans(config: PhdConfig) -> None:
 
 def test_empty_ues() -> None:
     """UEs without components, without detections, or without both, beside normal ones."""
-    steps = corridor_walk(4, 5, seed=7)
-    for k, (_, dets) in enumerate(steps):
-        dets[1] = np.zeros((0, 2))  # never detects: never has components either
-        if k % 2:
-            dets[2] = np.zeros((0, 2))  # has components, sometimes no detections
-    run_both(PhdConfig(), steps)
+    run_both(PhdConfig(), with_empty_ues(corridor_walk(4, 5, seed=7)))
 
 
 def test_single_ue() -> None:

@@ -119,11 +119,28 @@ class PhdConfig:
             )
 
 
-PRESETS = {"paper": PhdConfig.paper, "matched": PhdConfig.matched, "tuned": PhdConfig.tuned}
+def _raytrace(**overrides: object) -> PhdConfig:
+    """``tuned`` with Sigma matched to the radar front end on ray-traced data: diag((5 cm)^2,
+    (1 deg)^2). The detector measures single paths to ~1 cm / 0.2 deg and ray-traced echoes
+    (multipath interference, corner and wall-end scattering) to 1.8 cm / 0.38 deg RMS; the
+    Sigma is about 2.5 times those, so the gate absorbs the detector's bias on scatterers and
+    edges (up to ~5 cm / 1.5 deg) while a neighbouring wall (10-40 cm offsets in the corridor)
+    still starts its own track. Measured on the built-in corridor (docs/results/raytrace)."""
+    settings = {"measurement_cov": np.diag([0.05**2, np.deg2rad(1.0) ** 2])}
+    return PhdConfig.tuned(**{**settings, **overrides})
+
+
+PRESETS = {
+    "paper": PhdConfig.paper,
+    "matched": PhdConfig.matched,
+    "tuned": PhdConfig.tuned,
+    "raytrace": _raytrace,
+}
 
 
 def preset_config(preset: str, **overrides: object) -> PhdConfig:
-    """The parameters of a named preset (``paper``, ``matched``, ``tuned``), with overrides."""
+    """The parameters of a named preset (``paper``, ``matched``, ``tuned``, ``raytrace``), with
+    overrides."""
     if preset not in PRESETS:
         raise ValueError(f"preset: must be one of {sorted(PRESETS)}, got {preset!r}")
     return PRESETS[preset](**overrides)

@@ -54,6 +54,17 @@ def as_inputs(ue_xy: np.ndarray, detections: np.ndarray) -> tuple[np.ndarray, np
     return ue, np.asarray(detections, dtype=np.float64).reshape(-1, 2)
 
 
+def batch_inputs(
+    states: Sequence[FilterState], ue_xy: np.ndarray, detections: Sequence[np.ndarray]
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The UE positions (B, 2) and each UE's detections (M_b, 2) as float64, checked to hold
+    one entry per state (the input contract of every batched stepper)."""
+    ue = np.array(ue_xy, dtype=np.float64).reshape(-1, 2)
+    if not (len(states) == len(ue) == len(detections)):
+        raise ValueError("states, ue_xy and detections must have one entry per UE")
+    return ue, [np.asarray(d, dtype=np.float64).reshape(-1, 2) for d in detections]
+
+
 class NumpyBatchStepper:
     """One EK-PHD step (Sec. III) for any number of UEs, one after another, in numpy.
 
@@ -96,10 +107,8 @@ class NumpyBatchStepper:
         detections: Sequence[np.ndarray],
     ) -> list[StepResult]:
         """Advance every state by one step: UE b is at ``ue_xy[b]`` with ``detections[b]``."""
-        ue_xy = np.asarray(ue_xy, dtype=np.float64).reshape(-1, 2)
-        if not (len(states) == len(ue_xy) == len(detections)):
-            raise ValueError("states, ue_xy and detections must have one entry per UE")
-        return [self.step_one(s, u, d) for s, u, d in zip(states, ue_xy, detections, strict=True)]
+        ue, dets = batch_inputs(states, ue_xy, detections)
+        return [self.step_one(s, u, d) for s, u, d in zip(states, ue, dets, strict=True)]
 
 
 class EKPHDFilter:

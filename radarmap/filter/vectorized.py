@@ -26,7 +26,7 @@ from radarmap.filter.birth import MeasurementDrivenBirth
 from radarmap.filter.config import PhdConfig
 from radarmap.filter.mixture import GaussianMixture
 from radarmap.filter.models import RangeBearingModel, ReflectorTransition, wrap_angle
-from radarmap.filter.phd import FilterState, StepResult
+from radarmap.filter.phd import FilterState, StepResult, batch_inputs
 from radarmap.filter.reducer import MixtureReducer
 from radarmap.landmark import LandmarkType
 
@@ -186,9 +186,7 @@ class VectorizedBatchStepper:
         detections: Sequence[np.ndarray],
     ) -> list[StepResult]:
         """Advance every state by one step: UE b is at ``ue_xy[b]`` with ``detections[b]``."""
-        ue = np.array(ue_xy, dtype=np.float64).reshape(-1, 2)
-        if not (len(states) == len(ue) == len(detections)):
-            raise ValueError("states, ue_xy and detections must have one entry per UE")
+        ue, z_list = batch_inputs(states, ue_xy, detections)
         n_ues = len(ue)
         if n_ues == 0:
             return []
@@ -201,7 +199,6 @@ class VectorizedBatchStepper:
             birth_ids=np.concatenate([m.birth_ids for m in mixtures]),
         )
         comp_ue = np.repeat(np.arange(n_ues), [len(m) for m in mixtures])
-        z_list = [np.asarray(d, dtype=np.float64).reshape(-1, 2) for d in detections]
         z = np.concatenate(z_list)
         det_ue = np.repeat(np.arange(n_ues), [len(d) for d in z_list])
         prev = ue.copy()
