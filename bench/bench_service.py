@@ -21,8 +21,10 @@ import argparse
 import asyncio
 import json
 import multiprocessing as mp
+import os
 import socket
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -68,14 +70,121 @@ def _factory(backend: str):
     return NullStepper if backend == "null" else None
 
 
-def _zenoh_load(endpoint, devices, rate, detections, duration, queue) -> None:
+def _service_backend(backend: str) -> str:
+    return "numpy" if backend == "null" else backend
+
+
+def thread_cpu() -> dict[str, float]:
+    """CPU seconds (user + system) of each thread of this process, summed by thread name."""
+    tick = os.sysconf("SC_CLK_TCK")
+    py_names = {t.native_id: t.name for t in threading.enumerate()}
+    out: dict[str, float] = {}
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            stat = (task / "stat").read_text()
+        except OSError:
+            continue
+        name = py_names.get(int(task.name)) or stat[stat.index("(") + 1 : stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2 :].split()
+        name = name.rstrip("0123456789").rstrip("-_") or name  # zenoh pools: rx-0, rx-1 ...
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def cpu_delta(before: dict[str, float], after: dict[str, float], wall: float) -> dict:
+    """Per-thread-name CPU use between two thread_cpu() readings, in % of one core."""
+    per = {k: after[k] - before.get(k, 0.0) for k in after}
+    per = {k: round(100 * v / wall, 1) for k, v in sorted(per.items(), key=lambda kv: -kv[1])}
+    return {k: v for k, v in per.items() if v >= 0.5}
+
+
+def _header_prefix(device_id: str) -> bytes:
+    from radarmap_client.v1 import types_pb2
+
+    return types_pb2.DetectionBatch(device_id=device_id).SerializeToString()
+
+
+def _timestamped(prefix: bytes, seq: int, now_ns: int) -> bytes:
+    """``prefix`` (field 1) + seq (field 2) + timestamp (field 3), hand-encoded (protobuf's
+    encoding; equal to batch_header(), ~3x cheaper)."""
+    sec, nanos = divmod(now_ns, 1_000_000_000)
+    ts = b"\x08" + _varint(sec) + (b"\x10" + _varint(nanos) if nanos else b"")
+    return prefix + b"\x10" + _varint(seq) + b"\x1a" + bytes((len(ts),)) + ts
+
+
+def _varint(v: int) -> bytes:
+    out = bytearray()
+    while v >= 0x80:
+        out.append((v & 0x7F) | 0x80)
+        v >>= 7
+    out.append(v)
+    return bytes(out)
+
+
+def _zenoh_load(endpoint, devices, rate, detections, duration, burst, queue) -> None:
+    """The load generator (a separate process): N simulated UEs over one Zenoh session.
+
+    One publisher per UE (its own key), reliable, CongestionControl.BLOCK; payloads
+    pre-serialized (per publish only the seq/timestamp header is encoded). Pacing on the
+    monotonic clock: UE i publishes its k-th batch at t0 + (k + i/N)/rate (spread over the
+    period, as independent UEs do) or, with ``burst``, all N at t0 + k/rate. The batch
+    timestamp is the wall clock (time.time_ns) just before the put.
+    """
+    import zenoh
+
     from radarmap.scenario import load_scenario
-    from radarmap.service.uesim import make_fleet, publish_fleet
+    from radarmap.service.uesim import make_fleet, pingpong_index
+    from radarmap_client.publisher import zenoh_config
 
     fleet = make_fleet(load_scenario("corridor"), devices, detections=detections)
-    t0 = time.perf_counter()
-    sent = publish_fleet(fleet, [endpoint], rate, duration_s=duration)
-    queue.put({"published": sent, "publish_wall_s": time.perf_counter() - t0})
+    session = zenoh.open(zenoh_config("peer", connect=[endpoint]))
+    pubs = [
+        session.declare_publisher(
+            f"radarmap/v1/ue/{ue.device_id}/detections",
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        for ue in fleet
+    ]
+    prefixes = [_header_prefix(ue.device_id) for ue in fleet]
+    n_scans = [len(ue.bodies) for ue in fleet]
+    time.sleep(1.0)  # let the routes to the service settle
+    queue.put({"ready": True})
+    period = 1.0 / rate
+    slot = 0.0 if burst else period / devices
+    total = round(duration * rate) * devices
+
+    cpu0, t0 = time.process_time(), time.monotonic()
+    max_lag = 0.0
+    c = 0
+    time_ns, monotonic, sleep = time.time_ns, time.monotonic, time.sleep
+    while c < total:
+        k, i = divmod(c, devices)
+        due = t0 + k * period + i * slot
+        now = monotonic()
+        if due > now:
+            sleep(max(due - now, 0.0005))
+            continue
+        max_lag = max(max_lag, now - due)
+        ue = fleet[i]
+        body = ue.bodies[pingpong_index(k, n_scans[i], ue.start)]
+        pubs[i].put(_timestamped(prefixes[i], k + 1, time_ns()) + body)
+        c += 1
+    wall = time.monotonic() - t0
+    cpu = time.process_time() - cpu0
+    time.sleep(1.0)  # BLOCK never drops, but closing the session may: let the queues drain
+    for pub in pubs:
+        pub.undeclare()
+    session.close()
+    queue.put(
+        {
+            "published": c,
+            "publish_wall_s": round(wall, 3),
+            "publish_rate": round(c / wall, 1),
+            "max_lag_behind_schedule_ms": round(1000 * max_lag, 1),
+            "generator_cpu_percent": round(100 * cpu / wall, 1),
+        }
+    )
 
 
 def bench_zenoh(args) -> dict:
@@ -83,33 +192,40 @@ def bench_zenoh(args) -> dict:
     cfg = ServiceConfig(
         grpc_address="127.0.0.1:0",
         zenoh_listen=[endpoint],
-        backend="numpy" if args.backend == "null" else args.backend,
+        backend=_service_backend(args.backend),
         log_level="WARNING",
         zenoh_publish_maps=not args.no_maps,
+        zenoh_map_interval_ms=args.map_interval_ms,
     )
-    latencies: list[int] = []
     with ServiceThread(cfg, _factory(args.backend)) as svc:
         core = svc.core
-        publish = core.on_maps
-
-        def on_maps(updated):
-            latencies.extend(snap.updated_ns - snap.last_batch_ns for _, snap in updated)
-            return publish(updated) if publish is not None else 0
-
-        core.on_maps = on_maps
-        queue = mp.get_context("spawn").Queue()
-        proc = mp.get_context("spawn").Process(
+        ctx = mp.get_context("spawn")
+        queue = ctx.Queue()
+        proc = ctx.Process(
             target=_zenoh_load,
-            args=(endpoint, args.devices, args.rate, args.detections, args.duration, queue),
+            args=(
+                endpoint,
+                args.devices,
+                args.rate,
+                args.detections,
+                args.duration,
+                args.burst,
+                queue,
+            ),
         )
         proc.start()
+        assert queue.get(timeout=300)["ready"]
+        cpu0, tc0, w0 = time.process_time(), thread_cpu(), time.monotonic()
+        step0 = core.stats.step_seconds
         load = queue.get(timeout=args.duration + 300)
-        proc.join(30)
         deadline = time.monotonic() + args.drain_timeout
         while time.monotonic() < deadline and core.stats.applied < load["published"]:
-            time.sleep(0.05)
+            time.sleep(0.02)
+        wall = time.monotonic() - w0
+        cpu, tc1 = time.process_time() - cpu0, thread_cpu()
+        proc.join(30)
         s = core.stats
-        lat = np.array(latencies) / 1e6
+        lat = s.latency.summary()
         return {
             "mode": "zenoh",
             "backend": args.backend,
@@ -117,6 +233,7 @@ def bench_zenoh(args) -> dict:
             "rate_hz": args.rate,
             "detections": args.detections,
             "duration_s": args.duration,
+            "pacing": "burst" if args.burst else "spread",
             **load,
             "received": s.zenoh_received,
             "accepted": s.accepted,
@@ -124,11 +241,17 @@ def bench_zenoh(args) -> dict:
             "lost": load["published"] - s.applied,
             "dropped": dict(s.zenoh_dropped),
             "stepper_calls": s.stepper_calls,
-            "mean_devices_per_step": s.applied / max(s.stepper_calls, 1),
+            "mean_devices_per_step": round(s.applied / max(s.stepper_calls, 1), 1),
             "maps_published": s.maps_published,
-            "latency_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
-            "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None,
-            "latency_ms_max": float(lat.max()) if len(lat) else None,
+            "latency_ms_p50": round(lat["p50_ms"], 2),
+            "latency_ms_p90": round(lat["p90_ms"], 2),
+            "latency_ms_p99": round(lat["p99_ms"], 2),
+            "latency_ms_max": round(lat["max_ms"], 2),
+            "latency_batches": lat["count"],
+            "service_wall_s": round(wall, 2),
+            "service_cpu_percent": round(100 * cpu / wall, 1),
+            "service_threads_cpu_percent": cpu_delta(tc0, tc1, wall),
+            "step_worker_busy_percent": round(100 * (s.step_seconds - step0) / wall, 1),
         }
 
 
@@ -235,13 +358,19 @@ def bench_grpc(args) -> dict:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("mode", choices=["zenoh", "grpc-unary", "grpc-stream"])
-    p.add_argument("--backend", choices=["numpy", "warp", "null"], default="numpy")
+    p.add_argument("--backend", choices=["numpy", "vectorized", "warp", "null"], default="numpy")
     p.add_argument("--devices", type=int, default=1000)
     p.add_argument("--rate", type=float, default=10.0)
     p.add_argument("--detections", type=int, default=30)
     p.add_argument("--duration", type=float, default=20.0)
     p.add_argument("--drain-timeout", type=float, default=120.0)
     p.add_argument("--no-maps", action="store_true", help="do not publish map updates")
+    p.add_argument(
+        "--map-interval-ms", type=float, default=500.0, help="zenoh_map_interval_ms (drop mode)"
+    )
+    p.add_argument(
+        "--burst", action="store_true", help="all UEs publish at once each period (not spread)"
+    )
     p.add_argument("--concurrency", type=int, default=64)
     p.add_argument("--per-message", type=int, default=64)
     args = p.parse_args()

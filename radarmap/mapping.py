@@ -278,34 +278,106 @@ class OnlineMap:
     """The causal counterpart of :func:`postprocess`: the map as known at each step.
 
     A birth is shown at step k when it is present at k and has been present at
-    ``min_track_samples`` steps up to k; its type is the one with the highest average weight
-    over those steps.
+    ``min_track_samples`` steps up to k; its type is chosen by :func:`choose_type` from the
+    summed type weights and the bearing spread of those steps.
+
+    The per-birth counters live in slot arrays, vectorised over the births of a step (a
+    service updates thousands of these per second). A birth that has left the posterior never
+    returns (its components were pruned or merged into another lineage), so its slot is
+    recycled: memory stays bounded by the number of live births.
     """
+
+    _FIELDS = ("birth_id", "samples", "type_weight", "reference_rad", "low_rad", "high_rad")
 
     def __init__(self, config: PhdConfig | None = None) -> None:
         self.config = config or PhdConfig()
-        self._samples: dict[int, int] = defaultdict(int)
-        self._type_weight: dict[int, np.ndarray] = defaultdict(lambda: np.zeros(len(LandmarkType)))
-        self._aspect: dict[int, AspectSpread] = defaultdict(AspectSpread)
+        self._births = np.zeros(0, dtype=np.int64)  # live birth ids, sorted
+        self._samples = np.zeros(0, dtype=np.int64)
+        self._type_weight = np.zeros((0, len(LandmarkType)))
+        self._reference = np.zeros(0)  # first bearing, NaN before the first sample
+        self._low = np.zeros(0)
+        self._high = np.zeros(0)
 
     def update(self, est: LandmarkEstimates) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Add one step; return the shown landmarks: positions (L, 2), types (L,), birth ids."""
-        rows, mass = _rows_by_birth(est)
-        xy, types, births = [], [], []
-        for b, by_type in rows.items():
-            if mass[b] < self.config.extraction_threshold:
-                continue
-            self._samples[b] += 1
-            for t, r in by_type.items():
-                self._type_weight[b][t] += est.weights[r]
-            self._aspect[b].add(est.xy[next(iter(by_type.values()))], est.ue_xy)
-            best = choose_type(self._type_weight[b], self._aspect[b].spread_rad, self.config)
-            if self._samples[b] >= self.config.min_track_samples and best in by_type:
-                xy.append(est.xy[by_type[best]])
-                types.append(best)
-                births.append(b)
-        return (
-            np.array(xy).reshape(-1, 2),
-            np.array(types, dtype=np.int8),
-            np.array(births, dtype=np.int64),
+        rows = self.update_rows(est)
+        return est.xy[rows].reshape(-1, 2), est.types[rows].astype(np.int8), est.birth_ids[rows]
+
+    def update_rows(self, est: LandmarkEstimates) -> np.ndarray:
+        """Add one step; return the rows of ``est`` that the map shows (one per landmark)."""
+        births, first, inverse = np.unique(est.birth_ids, return_index=True, return_inverse=True)
+        self._keep_births(births)
+        mass = np.bincount(inverse, weights=est.weights, minlength=len(births))
+        present = mass >= self.config.extraction_threshold
+        self._samples[present] += 1
+        row_present = present[inverse]
+        np.add.at(
+            self._type_weight,
+            (inverse[row_present], est.types[row_present].astype(np.intp)),
+            est.weights[row_present],
         )
+        sight = est.xy[first[present]] - est.ue_xy
+        bearing = np.arctan2(sight[:, 1], sight[:, 0])
+        reference = self._reference[present]
+        reference = np.where(np.isnan(reference), bearing, reference)
+        relative = wrap_angle(bearing - reference)
+        self._reference[present] = reference
+        self._low[present] = np.minimum(self._low[present], relative)
+        self._high[present] = np.maximum(self._high[present], relative)
+
+        best = self._chosen_types()
+        wanted = births * len(LandmarkType) + best
+        keys = est.birth_ids * len(LandmarkType) + est.types
+        order = np.argsort(keys, kind="stable")
+        pos = np.minimum(np.searchsorted(keys[order], wanted), len(keys) - 1)
+        has_row = keys[order][pos] == wanted
+        shown = present & (self._samples >= self.config.min_track_samples) & has_row
+        return order[pos[shown]]
+
+    def _chosen_types(self) -> np.ndarray:
+        """:func:`choose_type` for every live birth at once."""
+        scatterer = self._type_weight[:, LandmarkType.SCATTERER]
+        reflector = self._type_weight[:, LandmarkType.REFLECTOR]
+        seen_around = self._high - self._low >= np.deg2rad(self.config.scatterer_min_aspect_deg)
+        is_scatterer = (scatterer > self.config.scatterer_weight_ratio * reflector) & seen_around
+        return np.where(is_scatterer, int(LandmarkType.SCATTERER), int(LandmarkType.REFLECTOR))
+
+    def _keep_births(self, births: np.ndarray) -> None:
+        """Make the live set ``births`` (sorted): keep their counters, start new ones at zero."""
+        if np.array_equal(births, self._births):
+            return
+        if len(self._births):
+            pos = np.minimum(np.searchsorted(self._births, births), len(self._births) - 1)
+            known = self._births[pos] == births
+        else:
+            pos, known = np.zeros(len(births), dtype=np.intp), np.zeros(len(births), dtype=bool)
+        samples = np.zeros(len(births), dtype=np.int64)
+        type_weight = np.zeros((len(births), len(LandmarkType)))
+        reference = np.full(len(births), np.nan)
+        low, high = np.zeros(len(births)), np.zeros(len(births))
+        samples[known] = self._samples[pos[known]]
+        type_weight[known] = self._type_weight[pos[known]]
+        reference[known] = self._reference[pos[known]]
+        low[known], high[known] = self._low[pos[known]], self._high[pos[known]]
+        self._births, self._samples, self._type_weight = births, samples, type_weight
+        self._reference, self._low, self._high = reference, low, high
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The counters as plain arrays (for snapshots), keyed by :attr:`_FIELDS`."""
+        values = (self._births, self._samples, self._type_weight, self._reference, self._low,
+                  self._high)  # fmt: skip
+        return {name: value.copy() for name, value in zip(self._FIELDS, values, strict=True)}
+
+    @classmethod
+    def from_arrays(cls, config: PhdConfig, arrays: dict[str, np.ndarray]) -> "OnlineMap":
+        """An OnlineMap with the counters of :meth:`to_arrays`."""
+        online = cls(config)
+        online._births = np.asarray(arrays["birth_id"], dtype=np.int64)
+        online._samples = np.asarray(arrays["samples"], dtype=np.int64)
+        online._type_weight = np.asarray(arrays["type_weight"], dtype=np.float64).reshape(
+            -1, len(LandmarkType)
+        )
+        online._reference = np.asarray(arrays["reference_rad"], dtype=np.float64)
+        online._low = np.asarray(arrays["low_rad"], dtype=np.float64)
+        online._high = np.asarray(arrays["high_rad"], dtype=np.float64)
+        return online

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field, fields
 
 from radarmap.filter.config import PRESETS
 
-BACKENDS = ("numpy", "warp")
+BACKENDS = ("numpy", "vectorized", "warp")
 ZENOH_MODES = ("peer", "client", "off")
 
 
@@ -40,7 +40,8 @@ class ServiceConfig:
     zenoh_multicast_scouting: bool = False
     zenoh_publish_maps: bool = True
     zenoh_map_congestion: str = "drop"  # drop: latest-wins map updates; block: never lose one
-    backend: str = "numpy"
+    zenoh_map_interval_ms: float = 500.0  # drop: at most one map update per device per interval
+    backend: str = "vectorized"  # radarmap.filter.vectorized; "numpy" is the reference
     filter_preset: str = "paper"
     auto_create: bool = True
     history_steps: int = 2000
@@ -72,6 +73,8 @@ class ServiceConfig:
         ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1")
+        if not self.zenoh_map_interval_ms >= 0:
+            raise ValueError("zenoh_map_interval_ms: must be >= 0")
         if not self.batch_linger_ms >= 0:
             raise ValueError("batch_linger_ms: must be >= 0")
         if not self.shutdown_grace_s >= 0:
@@ -88,7 +91,10 @@ _HELP = {
     "zenoh_multicast_scouting": "enable Zenoh multicast scouting (off by default)",
     "zenoh_publish_maps": "publish each device's map updates on radarmap/v1/ue/{id}/map",
     "zenoh_map_congestion": "congestion control of map updates: drop (latest wins) or block",
-    "backend": "batched filter stepper: numpy (reference) or warp (radarmap.kernels)",
+    "zenoh_map_interval_ms": "with --zenoh-map-congestion drop: publish each device's map at "
+    "most once per this many ms, the latest one (0: after every step); block publishes all",
+    "backend": "batched filter stepper: numpy (reference), vectorized "
+    "(radarmap.filter.vectorized, numpy over all UEs at once) or warp (radarmap.kernels)",
     "filter_preset": "filter parameters of devices created without a config: paper, matched "
     "or tuned (see radarmap.filter.PhdConfig)",
     "auto_create": "create unknown devices with the default config on their first batch",

@@ -39,8 +39,6 @@ log = logging.getLogger("radarmap.service.core")
 RECENT_SEQS = 1024
 """How many recently accepted seqs per device are remembered to acknowledge duplicates."""
 
-_PRUNE_EVERY = 256
-
 
 class ServiceError(Exception):
     """Base of the errors the RPC layer maps to status codes."""
@@ -70,6 +68,9 @@ def make_stepper_factory(backend: str) -> Callable[[PhdConfig], object]:
     """A constructor ``config -> stepper`` for the backend; radarmap.kernels only for warp."""
     if backend == "numpy":
         return NumpyBatchStepper
+    if backend == "vectorized":
+        vectorized = importlib.import_module("radarmap.filter.vectorized")
+        return vectorized.VectorizedBatchStepper
     if backend == "warp":
         kernels = importlib.import_module("radarmap.kernels")
         return kernels.WarpBatchStepper
@@ -120,40 +121,22 @@ class Device:
     def record(self, result, batch: ValidBatch, now_ns: int) -> None:
         """Fold one step's result into the history, the online map and the snapshot."""
         est = extract_landmarks(result.step, result.ue_xy, result.posterior)
-        shown_xy, shown_types, shown_births = self.online.update(est)
-        rows = {
-            (int(b), int(t)): r
-            for r, (b, t) in enumerate(zip(est.birth_ids, est.types, strict=True))
-        }
-        idx = np.array(
-            [rows[(int(b), int(t))] for b, t in zip(shown_births, shown_types, strict=True)],
-            dtype=np.intp,
-        )
+        idx = self.online.update_rows(est)
         snap = MapSnapshot(
             steps=self.filter.steps,
             last_seq=batch.seq,
             last_batch_ns=batch.timestamp_ns,
             updated_ns=now_ns,
             ue_xy=np.asarray(result.ue_xy, dtype=np.float64),
-            types=shown_types,
-            xy=shown_xy,
+            types=est.types[idx].astype(np.int8),
+            xy=est.xy[idx].reshape(-1, 2),
             covs=est.covs[idx].reshape(-1, 2, 2),
             weights=est.weights[idx],
-            birth_ids=shown_births,
+            birth_ids=est.birth_ids[idx],
         )
         with self.lock:
             self.history.append(est)
             self.snapshot = snap
-        if self.filter.steps % _PRUNE_EVERY == 0:
-            self._prune_online()
-
-    def _prune_online(self) -> None:
-        """Forget OnlineMap counters of births no longer in the mixture (they never return:
-        a birth id's components only descend from it), which bounds its memory."""
-        alive = set(self.filter.mixture.birth_ids.tolist())
-        for store in (self.online._samples, self.online._type_weight):
-            for b in [b for b in store if b not in alive]:
-                del store[b]
 
     # -- any thread ----------------------------------------------------------------------
     def map_proto(self, view: int) -> types_pb2.DeviceMap:
@@ -210,6 +193,69 @@ class Device:
         return out
 
 
+class LatencyHistogram:
+    """Batch latency (map updated - batch timestamp), log-spaced bins of ~2 % width.
+
+    Bins span 10 us .. 1000 s; values below (including negative ones: a device clock ahead
+    of the service's) fall in the first bin, above in the last. Quantiles are the upper edge
+    of the bin that holds them (an overestimate by at most one bin width, ~2 %). Written by
+    the step worker, read from any thread (a lock guards both).
+    """
+
+    def __init__(self, lo_ns: float = 1e4, hi_ns: float = 1e12, per_decade: int = 116) -> None:
+        decades = np.log10(hi_ns / lo_ns)
+        self.edges = np.geomspace(lo_ns, hi_ns, round(float(decades) * per_decade) + 1)
+        self.counts = np.zeros(len(self.edges) + 1, dtype=np.int64)
+        self.count = 0
+        self.sum_ns = 0
+        self.max_ns = 0
+        self.negative = 0
+        self._lock = threading.Lock()
+
+    def add(self, latencies_ns: np.ndarray) -> None:
+        lat = np.asarray(latencies_ns, dtype=np.int64)
+        if lat.size == 0:
+            return
+        bins = np.bincount(np.searchsorted(self.edges, lat), minlength=len(self.counts))
+        with self._lock:
+            self.counts += bins
+            self.count += int(lat.size)
+            self.sum_ns += int(lat.sum())
+            self.max_ns = max(self.max_ns, int(lat.max()))
+            self.negative += int((lat < 0).sum())
+
+    def reset(self) -> None:
+        with self._lock:
+            self.counts[:] = 0
+            self.count = self.sum_ns = self.max_ns = self.negative = 0
+
+    def quantile_ns(self, q: float) -> float:
+        """The q-quantile (0..1), as the upper edge of its bin; 0 when empty."""
+        with self._lock:
+            counts = self.counts.copy()
+            total, top = self.count, self.max_ns
+        if total == 0:
+            return 0.0
+        i = int(np.searchsorted(np.cumsum(counts), q * total, side="left"))
+        upper = self.edges[i] if i < len(self.edges) else float(top)
+        return float(min(upper, top))
+
+    def summary(self) -> dict[str, float]:
+        """count, mean/p50/p90/p99/p999/max in ms, negative (clock-skewed) count."""
+        with self._lock:
+            count, total, top, neg = self.count, self.sum_ns, self.max_ns, self.negative
+        return {
+            "count": count,
+            "mean_ms": total / count / 1e6 if count else 0.0,
+            "p50_ms": self.quantile_ns(0.50) / 1e6,
+            "p90_ms": self.quantile_ns(0.90) / 1e6,
+            "p99_ms": self.quantile_ns(0.99) / 1e6,
+            "p999_ms": self.quantile_ns(0.999) / 1e6,
+            "max_ms": top / 1e6,
+            "negative": neg,
+        }
+
+
 def snapshot_proto(device_id: str, snap: MapSnapshot) -> types_pb2.DeviceMap:
     """The online view of a snapshot as a DeviceMap."""
     out = types_pb2.DeviceMap(
@@ -257,6 +303,9 @@ class Stats:
         self.zenoh_dropped: dict[str, int] = {}
         self.stepper_calls = 0
         self.maps_published = 0
+        self.step_seconds = 0.0  # worker time in _apply (steps, records, hand-off of maps)
+        # map updated - batch timestamp, per applied batch that has a timestamp
+        self.latency = LatencyHistogram()
 
 
 class MappingCore:
@@ -458,6 +507,7 @@ class MappingCore:
         groups: dict[tuple, list[tuple[Device, ValidBatch]]] = {}
         for device, batch, _ in work:
             groups.setdefault(device.key, []).append((device, batch))
+        t0 = time.perf_counter()
         updated: list[tuple[Device, MapSnapshot]] = []
         for items in groups.values():
             stepper = self._stepper(items[0][0])
@@ -469,13 +519,20 @@ class MappingCore:
             for (device, batch), result in zip(items, results, strict=True):
                 device.record(result, batch, now)
                 updated.append((device, device.snapshot))
+            # "map updated": this step finished and every device's snapshot (GetMap, WatchMap,
+            # queries) reflects its batch; one clock reading after the group, conservatively
+            stamps = np.fromiter((b.timestamp_ns for _, b in items), np.int64, len(items))
+            done = time.time_ns()
+            self.stats.latency.add(done - stamps[stamps > 0])
         self.stats.applied += len(updated)
+        published = 0
         if self.on_maps is not None:
             try:
-                return int(self.on_maps(updated) or 0)
+                published = int(self.on_maps(updated) or 0)
             except Exception:
                 log.exception("map publication failed")
-        return 0
+        self.stats.step_seconds += time.perf_counter() - t0
+        return published
 
     # -- stats ---------------------------------------------------------------------------
     def stats_proto(self) -> types_pb2.ServiceStats:

@@ -12,6 +12,7 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
+from google.protobuf.message import DecodeError
 
 from radarmap.filter import PhdConfig
 from radarmap_client.v1 import types_pb2
@@ -70,10 +71,38 @@ def check_spd(m: types_pb2.Matrix2, path: str) -> np.ndarray:
     return a
 
 
-def validate_batch(
-    batch: types_pb2.DetectionBatch, path: str = "batch", max_detections: int = 1024
-) -> ValidBatch:
-    """Check every field of a DetectionBatch; the batch as numpy data."""
+def _detections_array(dets, path: str) -> np.ndarray:
+    """The (M, 2) [range_m, azimuth_rad] array of parsed Detection messages (checked)."""
+    n = len(dets)
+    if not n:
+        return np.zeros((0, 2))
+    z = np.fromiter(
+        (v for d in dets for v in (d.range_m, d.azimuth_rad)), dtype=np.float64, count=2 * n
+    ).reshape(n, 2)
+    _check_detections(z, path)
+    for i, d in enumerate(dets):
+        if d.HasField("covariance"):
+            check_spd(d.covariance, f"{path}.detections[{i}].covariance")
+    return z
+
+
+def _check_detections(z: np.ndarray, path: str) -> None:
+    """Vectorised checks of (M, 2) detections: finite, range > 0 (the first bad one named)."""
+    # fast screen: a finite sum means every entry is finite (NaN and inf propagate; an
+    # overflowing sum of finite values only takes the exact path below)
+    if math.isfinite(z.sum()) and z[:, 0].min() > 0.0:
+        return
+    ok = z[:, 0] > 0.0
+    finite = np.isfinite(z)
+    if not finite.all():
+        i, j = np.argwhere(~finite)[0]
+        name = "range_m" if j == 0 else "azimuth_rad"
+        raise ValidationError(f"{path}.detections[{i}].{name}", "must be a finite number")
+    i = int(np.flatnonzero(~ok)[0])
+    raise ValidationError(f"{path}.detections[{i}].range_m", "must be > 0")
+
+
+def _header_checks(batch: types_pb2.DetectionBatch, path: str) -> tuple[np.ndarray, int]:
     check_device_id(batch.device_id, f"{path}.device_id")
     if not batch.HasField("ue_pose") or not batch.ue_pose.HasField("position"):
         raise ValidationError(f"{path}.ue_pose.position", "required")
@@ -86,26 +115,78 @@ def validate_batch(
         if not 0 <= ts.nanos < 1_000_000_000:
             raise ValidationError(f"{path}.timestamp.nanos", "must be in [0, 1e9)")
         timestamp_ns = ts.seconds * 1_000_000_000 + ts.nanos
+    return np.array([x, y]), timestamp_ns
+
+
+def validate_batch(
+    batch: types_pb2.DetectionBatch, path: str = "batch", max_detections: int = 1024
+) -> ValidBatch:
+    """Check every field of a DetectionBatch; the batch as numpy data."""
+    ue_xy, timestamp_ns = _header_checks(batch, path)
     dets = batch.detections
     n = len(dets)
     if n > max_detections:
         raise ValidationError(f"{path}.detections", f"at most {max_detections} detections, got {n}")
-    if n:
-        z = np.array([(d.range_m, d.azimuth_rad) for d in dets], dtype=np.float64)
-        finite = np.isfinite(z)
-        if not finite.all():
-            i, j = np.argwhere(~finite)[0]
-            name = "range_m" if j == 0 else "azimuth_rad"
-            raise ValidationError(f"{path}.detections[{i}].{name}", "must be a finite number")
-        if not (z[:, 0] > 0.0).all():
-            i = int(np.flatnonzero(~(z[:, 0] > 0.0))[0])
-            raise ValidationError(f"{path}.detections[{i}].range_m", "must be > 0")
-        for i, d in enumerate(dets):
-            if d.HasField("covariance"):
-                check_spd(d.covariance, f"{path}.detections[{i}].covariance")
-    else:
-        z = np.zeros((0, 2))
-    return ValidBatch(batch.device_id, int(batch.seq), np.array([x, y]), z, timestamp_ns)
+    z = _detections_array(dets, path)
+    return ValidBatch(batch.device_id, int(batch.seq), ue_xy, z, timestamp_ns)
+
+
+# The wire form of one Detection{range_m, azimuth_rad} (both set, no covariance) inside a
+# DetectionBatch: field 5 (LEN) tag 0x2a, length 18, then tag 0x09 + 8-byte double range_m and
+# tag 0x11 + 8-byte double azimuth_rad. Serializers emit fields in number order, so a batch
+# from the SDK (or any protobuf library) is "header fields 1..4" followed by M such records.
+_RECORD = np.dtype(
+    [("tag", "u1"), ("len", "u1"), ("t_r", "u1"), ("r", "<f8"), ("t_az", "u1"), ("az", "<f8")]
+)
+_RECORD_START = b"\x2a\x12\x09"
+
+
+def parse_and_validate(
+    payload: bytes, path: str = "batch", max_detections: int = 1024
+) -> ValidBatch:
+    """Decode a serialized DetectionBatch and validate it (the Zenoh ingestion path).
+
+    Fast path, exactly equivalent to ``validate_batch(DetectionBatch.FromString(payload))``:
+    when the payload is ``head + M canonical detection records`` (see ``_RECORD``), only the
+    small head is parsed by protobuf and the detections are read with one ``np.frombuffer``
+    and checked vectorised. It is sound because protobuf messages concatenate: if ``head``
+    parses as a complete DetectionBatch without detections and the tail is exactly M
+    well-formed records of field 5, the whole payload is that head plus those M detections in
+    order. Anything else (covariances, a 0.0 value omitted on the wire, unusual field order,
+    a record-like byte pattern inside the head) takes the general path. Raises DecodeError or
+    ValidationError.
+    """
+    start = payload.find(_RECORD_START)
+    if start >= 0 and (len(payload) - start) % _RECORD.itemsize == 0:
+        n = (len(payload) - start) // _RECORD.itemsize
+        step = _RECORD.itemsize
+        if (
+            payload[start::step] == b"\x2a" * n
+            and payload[start + 1 :: step] == b"\x12" * n
+            and payload[start + 2 :: step] == b"\x09" * n
+            and payload[start + 11 :: step] == b"\x11" * n
+        ):
+            rec = np.frombuffer(payload, dtype=_RECORD, count=n, offset=start)
+            head = types_pb2.DetectionBatch()
+            try:
+                head.ParseFromString(payload[:start])
+                parsed = len(head.detections) == 0
+            except DecodeError:
+                parsed = False
+            if parsed:
+                ue_xy, timestamp_ns = _header_checks(head, path)
+                if n > max_detections:
+                    raise ValidationError(
+                        f"{path}.detections", f"at most {max_detections} detections, got {n}"
+                    )
+                z = np.empty((n, 2))
+                z[:, 0] = rec["r"]
+                z[:, 1] = rec["az"]
+                _check_detections(z, path)
+                return ValidBatch(head.device_id, int(head.seq), ue_xy, z, timestamp_ns)
+    raw = types_pb2.DetectionBatch()
+    raw.ParseFromString(payload)
+    return validate_batch(raw, path, max_detections)
 
 
 def phd_config_from_proto(config: types_pb2.FilterConfig | None, path: str = "config") -> PhdConfig:

@@ -30,13 +30,17 @@ from google.protobuf.message import DecodeError
 
 from radarmap.service.config import ServiceConfig
 from radarmap.service.core import Device, MappingCore, MapSnapshot, ServiceError, snapshot_proto
-from radarmap.service.validation import ValidationError, validate_batch
+from radarmap.service.validation import ValidationError, parse_and_validate
 from radarmap_client.v1 import types_pb2
 
 log = logging.getLogger("radarmap.service.zenoh")
 
 DETECTIONS_KEY = "radarmap/v1/ue/*/detections"
 MAP_KEY = "radarmap/v1/ue/*/map"
+RX_CAPACITY = 16384
+"""Samples Zenoh may queue for the rx thread before it back-pressures the publishers."""
+RX_BULK = 512
+"""Most samples the rx thread decodes per hand-off to the loop."""
 
 
 def zenoh_session_config(cfg: ServiceConfig) -> Any:
@@ -52,6 +56,99 @@ def zenoh_session_config(cfg: ServiceConfig) -> Any:
     return config
 
 
+class MapPublisher:
+    """A thread that publishes map updates off the step worker.
+
+    * ``every_update`` (``--zenoh-map-congestion block``): every submitted map, in order;
+    * otherwise latest wins: a device's map is published at most once per ``interval_s``
+      (``--zenoh-map-interval-ms``); a newer snapshot submitted meanwhile replaces the waiting
+      one, so a subscriber sees the device's latest map at a bounded rate (and a query on the
+      key always answers the current map). With ``interval_s == 0`` every step's map is
+      published unless the thread falls behind, in which case it skips to the latest.
+
+    The latency metric does not wait for this thread: a batch counts as applied when its
+    step finished and the device's snapshot reflects it (see MappingCore._apply).
+    """
+
+    def __init__(self, publish_one, stats, every_update: bool, interval_s: float) -> None:
+        self._publish_one = publish_one
+        self._stats = stats
+        self._every = every_update
+        self._interval = interval_s
+        self._cond = threading.Condition()
+        self._fifo: deque[tuple[Device, MapSnapshot]] = deque()
+        self._latest: dict[str, tuple[Device, MapSnapshot]] = {}
+        self._next_ok: dict[str, float] = {}  # device id -> monotonic time it may publish again
+        self._stopping = False
+        self._flush = False
+        self._thread = threading.Thread(target=self._main, name="radarmap-maps", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def submit(self, updated: list[tuple[Device, MapSnapshot]]) -> None:
+        with self._cond:
+            if self._every:
+                self._fifo.extend(updated)
+            else:
+                latest = self._latest
+                for device, snap in updated:
+                    latest[device.device_id] = (device, snap)
+            self._cond.notify()
+
+    def stop(self, flush: bool = True, timeout_s: float = 30.0) -> None:
+        with self._cond:
+            self._stopping = True
+            self._flush = flush
+            self._cond.notify()
+        self._thread.join(timeout_s)
+
+    def _due(self) -> tuple[list[tuple[Device, MapSnapshot]], float | None]:
+        """Under the lock: the maps to publish now, and how long to wait for the next one."""
+        if self._every:
+            out = list(self._fifo)
+            self._fifo.clear()
+            return out, None
+        if self._flush or self._interval <= 0:
+            out = list(self._latest.values())
+            self._latest.clear()
+            return out, None
+        now = time.monotonic()
+        out, wait = [], None
+        next_ok = self._next_ok
+        for device_id in list(self._latest):
+            t = next_ok.get(device_id, 0.0)
+            if t <= now:
+                out.append(self._latest.pop(device_id))
+                next_ok[device_id] = now + self._interval
+            else:
+                wait = t - now if wait is None else min(wait, t - now)
+        if len(next_ok) > 4 * len(self._latest) + 4096:  # forget long-idle devices
+            for device_id in [d for d, t in next_ok.items() if t <= now]:
+                del next_ok[device_id]
+        return out, wait
+
+    def _main(self) -> None:
+        while True:
+            with self._cond:
+                while True:
+                    work, wait = self._due()
+                    if work:
+                        break
+                    if self._stopping and not self._fifo and not self._latest:
+                        return
+                    if self._stopping and self._flush:
+                        continue
+                    self._cond.wait(wait)
+            n = 0
+            for device, snap in work:
+                try:
+                    n += self._publish_one(device, snap)
+                except Exception:
+                    log.exception("map publication failed", extra={"device_id": device.device_id})
+            self._stats.maps_published += n
+
+
 class ZenohBridge:
     """The service's Zenoh session: subscriber, map publishers, queryable."""
 
@@ -61,13 +158,13 @@ class ZenohBridge:
         self.loop = loop
         self.session: Any = None
         self._subscriber: Any = None
+        self._rx_thread: threading.Thread | None = None
         self._queryable: Any = None
-        self._publishers: dict[str, Any] = {}
         self._inbox: deque = deque()
         self._scheduled = False
         self._received = 0  # Zenoh thread only; copied to stats on the loop
         self._last_log: dict[str, float] = {}
-        self._pub_lock = threading.Lock()
+        self._map_thread: MapPublisher | None = None
 
     def open(self) -> None:
         import zenoh
@@ -75,8 +172,30 @@ class ZenohBridge:
         self._zenoh = zenoh
         self.session = zenoh.open(zenoh_session_config(self.cfg))
         self._queryable = self.session.declare_queryable(MAP_KEY, self._on_query)
-        self._subscriber = self.session.declare_subscriber(DETECTIONS_KEY, self._on_sample)
+        # a FIFO channel drained by our own thread in bulk: one GIL acquisition and one
+        # loop wake-up per bulk instead of per sample (full channel: Zenoh back-pressure)
+        self._subscriber = self.session.declare_subscriber(
+            DETECTIONS_KEY, zenoh.handlers.FifoChannel(RX_CAPACITY)
+        )
+        self._rx_thread = threading.Thread(
+            target=self._rx_main, args=(self._subscriber.handler,), name="radarmap-zenoh-rx"
+        )
+        self._rx_thread.daemon = True
+        self._rx_thread.start()
+        self._map_congestion = (
+            zenoh.CongestionControl.BLOCK
+            if self.cfg.zenoh_map_congestion == "block"
+            else zenoh.CongestionControl.DROP
+        )
         if self.cfg.zenoh_publish_maps:
+            block = self.cfg.zenoh_map_congestion == "block"
+            self._map_thread = MapPublisher(
+                self._publish_one,
+                self.core.stats,
+                every_update=block,
+                interval_s=0.0 if block else self.cfg.zenoh_map_interval_ms / 1000.0,
+            )
+            self._map_thread.start()
             self.core.on_maps = self.publish_maps
         log.info(
             "zenoh session open",
@@ -91,31 +210,64 @@ class ZenohBridge:
     def stop_ingest(self) -> None:
         """Stop taking new samples (the session stays open to publish the final maps)."""
         if self._subscriber is not None:
-            self._subscriber.undeclare()
+            self._subscriber.undeclare()  # the rx thread takes what is queued, then ends
             self._subscriber = None
+        if self._rx_thread is not None:
+            self._rx_thread.join(10)
+            self._rx_thread = None
 
     def close(self) -> None:
         self.stop_ingest()
+        if self._map_thread is not None:  # publish the maps still waiting, then stop
+            self._map_thread.stop(flush=True)
+            self._map_thread = None
         if self._queryable is not None:
             self._queryable.undeclare()
-        with self._pub_lock:
-            for p in self._publishers.values():
-                p.undeclare()
-            self._publishers.clear()
         if self.session is not None:
             self.session.close()
             self.session = None
 
     # -- ingestion -------------------------------------------------------------------------
+    def _rx_main(self, handler: Any) -> None:
+        """rx thread: block for a sample (without the GIL), then take every queued one
+        (up to RX_BULK), decode and validate them, and hand the bulk to the loop."""
+        decode = self._decode
+        try_recv = handler.try_recv
+        inbox = self._inbox
+        while True:
+            try:
+                sample = handler.recv()
+            except Exception:  # ZError: the subscriber was undeclared and the queue is empty
+                return
+            items = [decode(sample)]
+            while len(items) < RX_BULK:
+                sample = try_recv()
+                if sample is None:
+                    break
+                items.append(decode(sample))
+            inbox.extend(items)
+            self._wake_loop()
+
+    def _wake_loop(self) -> None:
+        if not self._scheduled:
+            self._scheduled = True
+            try:
+                self.loop.call_soon_threadsafe(self._drain)
+            except RuntimeError:  # loop closed during shutdown
+                pass
+
     def _on_sample(self, sample: Any) -> None:
-        """Zenoh thread: decode and validate; hand the result to the loop."""
+        """Callback form (one sample): decode and validate; hand the result to the loop."""
+        self._inbox.append(self._decode(sample))
+        self._wake_loop()
+
+    def _decode(self, sample: Any) -> tuple:
+        """Decode and validate one sample: ("ok", ValidBatch) or ("drop", reason, detail)."""
         key = str(sample.key_expr)
         parts = key.split("/")
         item: tuple
         try:
-            raw = types_pb2.DetectionBatch()
-            raw.ParseFromString(sample.payload.to_bytes())
-            batch = validate_batch(raw, "batch", self.cfg.max_detections)
+            batch = parse_and_validate(sample.payload.to_bytes(), "batch", self.cfg.max_detections)
             if len(parts) != 5 or parts[3] != batch.device_id:
                 item = (
                     "drop",
@@ -128,13 +280,7 @@ class ZenohBridge:
             item = ("drop", "decode", f"{key}: {exc}")
         except ValidationError as exc:
             item = ("drop", "invalid", f"{key}: {exc}")
-        self._inbox.append(item)
-        if not self._scheduled:
-            self._scheduled = True
-            try:
-                self.loop.call_soon_threadsafe(self._drain)
-            except RuntimeError:  # loop closed during shutdown
-                pass
+        return item
 
     def _drain(self) -> None:
         """Loop thread: the same ingestion path as gRPC pushes."""
@@ -173,42 +319,29 @@ class ZenohBridge:
                 )
 
     # -- maps ------------------------------------------------------------------------------
-    def _publisher(self, device_id: str) -> Any:
-        pub = self._publishers.get(device_id)
-        if pub is None:
-            z = self._zenoh
-            congestion = (
-                z.CongestionControl.BLOCK
-                if self.cfg.zenoh_map_congestion == "block"
-                else z.CongestionControl.DROP
-            )
-            with self._pub_lock:
-                pub = self._publishers[device_id] = self.session.declare_publisher(
-                    f"radarmap/v1/ue/{device_id}/map",
-                    congestion_control=congestion,
-                    reliability=z.Reliability.RELIABLE,
-                )
-        return pub
-
     def publish_maps(self, updated: list[tuple[Device, MapSnapshot]]) -> int:
-        """Worker thread: publish the online map of every device a step updated."""
-        if self.session is None:
-            return 0
-        n = 0
-        for device, snap in updated:
-            if device.deleted:
-                continue
-            self._publisher(device.device_id).put(
-                snapshot_proto(device.device_id, snap).SerializeToString()
-            )
-            n += 1
-        return n
+        """Worker thread: hand the step's updated maps to the map publisher thread.
 
-    def forget(self, device_id: str) -> None:
-        with self._pub_lock:
-            pub = self._publishers.pop(device_id, None)
-        if pub is not None:
-            pub.undeclare()
+        Returns 0: the publisher thread counts what it publishes (ServiceStats
+        zenoh_maps_published) itself.
+        """
+        if self.session is not None and self._map_thread is not None:
+            self._map_thread.submit(updated)
+        return 0
+
+    def _publish_one(self, device: Device, snap: MapSnapshot) -> bool:
+        """Map publisher thread: serialize and put one map (False when the device is gone)."""
+        if device.deleted or self.session is None:
+            return False
+        # session.put, not one declared Publisher per device: with ~1000 declared publishers
+        # zenoh's rx path costs ~10x more per incoming sample (measured: the rx thread went
+        # from ~8 % to ~85 % of a core at 10 000 detection samples/s)
+        self.session.put(
+            f"radarmap/v1/ue/{device.device_id}/map",
+            snapshot_proto(device.device_id, snap).SerializeToString(),
+            congestion_control=self._map_congestion,
+        )
+        return True
 
     def _on_query(self, query: Any) -> None:
         """Zenoh thread: reply with the current map of each matching device."""

@@ -57,6 +57,10 @@ def service():
         zenoh_listen=[endpoint],
         log_json=True,
         zenoh_map_congestion="block",
+        # the reference backend: test_map_matches_the_offline_filter compares the online view
+        # with == against the numpy offline filter (the default, vectorized, agrees to ~1e-14;
+        # test_vectorized_backend_gives_the_numpy_map checks it through the service)
+        backend="numpy",
     )
     with ServiceThread(cfg) as svc:
         svc.endpoint = endpoint
@@ -424,3 +428,178 @@ def test_sigterm_applies_accepted_batches_before_exit(scans):
     assert stopped and stopped[0]["accepted"] == stopped[0]["applied"] == 400, err
     assert any(r["msg"] == "draining" for r in logs)
     assert pending >= 0
+
+
+# -- ingestion fast path, latency histogram, map publisher, backends -------------------------
+
+
+def _payload(device="fast-dev", seq=3, dets=((2.0, 1.5), (3.0, -1.5), (4.5, 0.25))):
+    return make_batch(device, seq, (60.0, 36.0), dets, timestamp_ns=1_700_000_000_123_456_789)
+
+
+def _same(a, b):
+    assert (a.device_id, a.seq, a.timestamp_ns) == (b.device_id, b.seq, b.timestamp_ns)
+    np.testing.assert_array_equal(a.ue_xy, b.ue_xy)
+    np.testing.assert_array_equal(a.detections, b.detections)
+
+
+@pytest.mark.parametrize(
+    "build",
+    [
+        lambda: _payload(),  # canonical: the frombuffer fast path
+        lambda: _payload(dets=((2.0, 0.0), (3.0, 1.0))),  # 0.0 omitted on the wire: general path
+        lambda: _payload(dets=()),
+        lambda: make_batch("c", 1, (1, 2), [(2.0, 0.1)], covariances=[(0.1, 0.0, 0.0, 0.2)]),
+    ],
+)
+def test_zenoh_decode_fast_path_equals_the_general_path(build):
+    from radarmap.service.validation import parse_and_validate, validate_batch
+
+    msg = build()
+    _same(parse_and_validate(msg.SerializeToString()), validate_batch(msg))
+    # fields in another order (legal protobuf): detections first, header after
+    head = types_pb2.DetectionBatch()
+    head.CopyFrom(msg)
+    del head.detections[:]
+    dets = types_pb2.DetectionBatch(detections=msg.detections)
+    reordered = dets.SerializeToString() + head.SerializeToString()
+    _same(parse_and_validate(reordered), validate_batch(msg))
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda b: setattr(b.detections[1], "range_m", -2.0), "batch.detections[1].range_m: must"),
+        (lambda b: setattr(b.detections[2], "azimuth_rad", float("nan")), "[2].azimuth_rad"),
+        (lambda b: setattr(b.detections[0], "range_m", float("inf")), "[0].range_m: must be a"),
+        (lambda b: setattr(b, "device_id", "bad id"), "batch.device_id"),
+        (lambda b: b.ClearField("ue_pose"), "batch.ue_pose.position: required"),
+    ],
+)
+def test_zenoh_decode_fast_path_names_the_bad_field(mutate, message):
+    from radarmap.service.validation import ValidationError, parse_and_validate
+
+    msg = _payload()
+    mutate(msg)
+    with pytest.raises(ValidationError) as info:
+        parse_and_validate(msg.SerializeToString())
+    assert message in str(info.value)
+    with pytest.raises(ValidationError):
+        parse_and_validate(msg.SerializeToString(), max_detections=2)
+
+
+def test_latency_histogram_quantiles():
+    from radarmap.service.core import LatencyHistogram
+
+    h = LatencyHistogram()
+    values = np.random.default_rng(0).lognormal(np.log(5e6), 1.0, 20_000).astype(np.int64)
+    h.add(values[:10_000])
+    h.add(values[10_000:])
+    s = h.summary()
+    assert s["count"] == 20_000 and s["max_ms"] == values.max() / 1e6
+    for q in (0.5, 0.9, 0.99):
+        exact = np.quantile(values, q)
+        assert exact <= h.quantile_ns(q) <= exact * 1.03
+    h.add(np.array([-5, 0]))  # device clock ahead: counted, in the first bin
+    assert h.summary()["negative"] == 1
+    h.reset()
+    assert h.summary()["count"] == 0 and h.quantile_ns(0.99) == 0.0
+
+
+def test_applied_batches_feed_the_latency_histogram(service, client):
+    hist = service.core.stats.latency
+    before = hist.summary()["count"]
+    for k in range(1, 6):
+        assert client.push(batch("lat-dev", k), wait_for_step=True).applied
+    s = hist.summary()
+    assert s["count"] == before + 5
+    assert 0 < s["p50_ms"] < 10_000 and s["max_ms"] >= s["p99_ms"] > 0
+
+
+def test_map_publisher_latest_wins_at_a_bounded_rate():
+    from radarmap.service.core import Device, MapSnapshot, Stats
+    from radarmap.service.zenoh_bridge import MapPublisher
+
+    published = []
+    stats = Stats()
+    pub = MapPublisher(
+        lambda d, s: published.append((d.device_id, s.steps)) or True,
+        stats,
+        every_update=False,
+        interval_s=0.2,
+    )
+    pub.start()
+    devs = [Device(f"mp-{i}", PhdConfig(), 10, auto=True) for i in range(3)]
+    t0 = time.monotonic()
+    for step in range(1, 101):
+        pub.submit([(d, MapSnapshot(steps=step)) for d in devs])
+        time.sleep(0.004)
+    wall = time.monotonic() - t0
+    pub.stop(flush=True)
+    for d in devs:
+        steps = [s for name, s in published if name == d.device_id]
+        assert steps == sorted(steps) and steps[-1] == 100  # the latest one, flushed at stop
+        assert 2 <= len(steps) <= wall / 0.2 + 2
+    assert stats.maps_published == len(published)
+
+
+def test_map_publisher_every_update_in_order():
+    from radarmap.service.core import Device, MapSnapshot, Stats
+    from radarmap.service.zenoh_bridge import MapPublisher
+
+    published = []
+    pub = MapPublisher(
+        lambda d, s: published.append(s.steps) or True, Stats(), every_update=True, interval_s=0
+    )
+    pub.start()
+    dev = Device("mp-all", PhdConfig(), 10, auto=True)
+    for step in range(1, 201):
+        pub.submit([(dev, MapSnapshot(steps=step))])
+    pub.stop(flush=True)
+    assert published == list(range(1, 201))
+
+
+def test_config_accepts_the_vectorized_backend_and_checks_the_map_interval():
+    assert ServiceConfig(backend="vectorized").validate().backend == "vectorized"
+    with pytest.raises(ValueError, match="zenoh_map_interval_ms"):
+        ServiceConfig(zenoh_map_interval_ms=-1).validate()
+
+
+def _online_map_via_service(backend, scans):
+    cfg = ServiceConfig(grpc_address="127.0.0.1:0", zenoh_mode="off", backend=backend)
+    with ServiceThread(cfg) as svc, RadarmapClient(svc.target, timeout_s=30) as c:
+        for dev in ("bk-a", "bk-b"):  # two devices: one stepper call holds both
+            batches = [make_batch(dev, k + 1, s.ue_xy, s.detections) for k, s in enumerate(scans)]
+            assert c.stream(batches).accepted == len(scans)
+        for dev in ("bk-a", "bk-b"):
+            wait_for(
+                lambda d=dev: c.get_map(d, view=types_pb2.MAP_VIEW_ONLINE).steps == len(scans),
+                timeout_s=40,
+                what=f"{backend}: all steps applied",
+            )
+        assert c.stats().backend == backend
+        return {dev: c.get_map(dev) for dev in ("bk-a", "bk-b")}
+
+
+@pytest.mark.timeout(120)
+def test_vectorized_backend_gives_the_numpy_map(scans):
+    pytest.importorskip("radarmap.filter.vectorized")
+    scans = scans[:120]
+    want = _online_map_via_service("numpy", scans)
+    got = _online_map_via_service("vectorized", scans)
+    for dev in want:
+        w, g = want[dev], got[dev]
+        assert g.steps == w.steps and g.last_seq == w.last_seq
+
+        def rows(m):
+            return sorted(
+                (lm.birth_id, lm.type, lm.position.x_m, lm.position.y_m, lm.weight)
+                for lm in m.landmarks
+            )
+
+        assert len(rows(g)) == len(rows(w)) > 0
+        np.testing.assert_allclose(np.array(rows(g)), np.array(rows(w)), rtol=1e-9, atol=1e-9)
+        walls = [
+            [(p.start.x_m, p.start.y_m, p.end.x_m, p.end.y_m) for p in m.walls] for m in (g, w)
+        ]
+        np.testing.assert_allclose(np.array(walls[0]), np.array(walls[1]), atol=1e-9)
