@@ -9,6 +9,13 @@ of ``y`` and ``x`` and the copy back; ``detect_s`` the detector (numpy, host);
 ``sweep_s`` = correlate_total + detect. Bytes moved by launch 1: ``y`` and ``x`` complex64
 (2 x 63.9 MB) read plus ``Hhat`` written; the floor at 3.35 TB/s (H100 SXM HBM3) is reported.
 Writes ``DIR/bench_frontend.json``.
+
+``--compare-l1`` instead compares the detector's estimator (parabolic + zoom-DFT range, ML
+beam-pattern angle) with the l1-regularised least-squares estimator of
+:mod:`radarmap.radar.sparse` on the same sweeps (single wall echoes at 1-10 m, pairs of close
+echoes) and writes ``DIR/compare_l1.json`` and ``DIR/compare_l1.md``::
+
+    python bench/bench_frontend.py --compare-l1 --trials 20 --out docs/results/raytrace
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from radarmap.propagation import PathSet  # noqa: E402
 from radarmap.radar import Frontend, RadarConfig, single_path_accuracy, wall_echo  # noqa: E402
 from radarmap.radar.correlation import correlate_numpy  # noqa: E402
 from radarmap.radar.detection import Detector  # noqa: E402
+from radarmap.radar.sparse import L1Config, compare_estimators  # noqa: E402
 from radarmap.radar.synthesis import synthesize_sweep  # noqa: E402
 
 HBM_BYTES_PER_S = 3.35e12
@@ -45,15 +53,49 @@ def _median_time(fn, repeats: int, sync: str | None = None) -> float:
     return float(np.median(times))
 
 
+def compare_l1(trials: int, out: Path) -> list[dict]:
+    """The estimator comparison table (module docstring)."""
+    rng = np.random.default_rng(7)
+    single = [[(rng.uniform(1.0, 10.0), rng.uniform(-np.pi, np.pi))] for _ in range(trials)]
+    cases = {"single path, 1-10 m": single}
+    for sep in (0.3, 0.5, 0.8):
+        cases[f"two paths, {sep:g} m apart in range"] = [[(4.0, 0.3), (4.0 + sep, 0.3)]] * 2
+    for sep in (8, 14, 20):
+        cases[f"two paths, {sep} deg apart"] = [[(4.0, 0.3), (4.0, 0.3 + np.deg2rad(sep))]] * 2
+    l1 = L1Config(patch_bins=4.0, grid_half_bins=3.0, grid_half_deg=6.0, grid_step_deg=0.5)
+    t0 = time.perf_counter()
+    rows = compare_estimators(Detector(RadarConfig()), cases, seed=3, l1=l1)
+    lines = [
+        "| case | estimator | paths | resolved | range RMSE [m] | azimuth RMSE [deg] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        rr = "-" if r["range_rmse_m"] is None else f"{r['range_rmse_m']:.2e}"
+        ar = "-" if r["azimuth_rmse_deg"] is None else f"{r['azimuth_rmse_deg']:.2e}"
+        lines.append(
+            f"| {r['case']} | {r['estimator']} | {r['paths']} | {r['resolved']} | {rr} | {ar} |"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {"l1_config": l1.__dict__, "rows": rows, "seconds": time.perf_counter() - t0}
+    (out / "compare_l1.json").write_text(json.dumps(doc, indent=2) + "\n")
+    (out / "compare_l1.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return rows
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="out/bench")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--trials", type=int, default=20, help="single-path accuracy trials")
+    ap.add_argument("--compare-l1", action="store_true", help="estimator comparison only")
     args = ap.parse_args()
     wp.config.quiet = True
     wp.init()
+    if args.compare_l1:
+        compare_l1(args.trials, Path(args.out))
+        return 0
     cfg = RadarConfig()
     rng = np.random.default_rng(0)
     paths = PathSet.concat([wall_echo(1.5, 0.3), wall_echo(4.2, -2.0), wall_echo(7.7, 2.4)])

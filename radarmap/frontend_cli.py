@@ -6,8 +6,13 @@
   and range-angle detection (:mod:`radarmap.radar`) for every position; each line is
   ``{"step": k, "ue": [x, y], "detections": [[range_m, azimuth_rad], ...],
   "covariances": [[[...], [...]], ...]}``.
-* ``radarmap map detections.jsonl -o map.json``: the EK-PHD filter and the paper's
-  post-processing; writes the map (``MapEstimate.to_dict()``).
+* ``radarmap map detections.jsonl -o map.json [--preset raytrace]``: the EK-PHD filter and
+  the paper's post-processing; writes the map (``MapEstimate.to_dict()``).
+* ``radarmap evaluate-raytrace [SCENARIO] --out DIR``: the paper's realistic evaluation (its
+  Fig. 2) on the full chain at 1 m and 0.1 m steps, for several filter presets and seeds:
+  ``fig2_1m.png``, ``fig2_0.1m.png``, ``results.md``, ``results.json``
+  (:func:`evaluate_raytrace`). Each detection is also attributed to the path that dominates
+  its cell (:func:`attribute_detections`), which shows where ghosts come from.
 
 :func:`raytrace_scans` (trace + sense for a scenario, truth from the single-bounce visibility
 model) and :func:`scans_from_paths` (sense for a paths document whose ``scene`` is the truth)
@@ -24,24 +29,31 @@ from pathlib import Path
 
 import numpy as np
 
-from radarmap.filter import PhdConfig
+from radarmap.filter.config import PRESETS, preset_config
+from radarmap.geometry import wrap_angle
 from radarmap.mapping import postprocess
 from radarmap.measurement import CLUTTER_SOURCE, Scan, SingleBounceModel, VisibleLandmarks
 from radarmap.propagation import (
     PathsDocument,
+    PathSet,
     TracerConfig,
     load_paths,
     save_paths,
     trace_track,
 )
+from radarmap.propagation.materials import C0
+from radarmap.propagation.tracer import KIND_EDGE, KIND_SCATTERER
+from radarmap.radar.array import beamformers, steering
 from radarmap.radar.config import RadarConfig
 from radarmap.radar.detection import Detections, Detector, DetectorConfig
 from radarmap.radar.pipeline import Frontend
 from radarmap.scenario import DEFAULT_MAX_RANGE_M, Scenario, load_scenario
-from radarmap.simulate import run_filter
+from radarmap.simulate import evaluate_run, run_filter
 
 __all__ = [
     "MATCH_RADIUS_M",
+    "attribute_detections",
+    "evaluate_raytrace",
     "make_frontend",
     "raytrace_scans",
     "read_detections",
@@ -209,6 +221,209 @@ def read_detections(path: str | Path) -> list[Scan]:
     return scans
 
 
+ATTRIBUTION_LABELS = (
+    "single-bounce wall",
+    "scatterer",
+    "wall end (diffraction)",
+    "multi-bounce, on its path",
+    "leakage (beam sidelobes)",
+)
+
+
+def attribute_detections(paths: PathSet, dets: Detections, radar: RadarConfig) -> np.ndarray:
+    """For every detection, the index into :data:`ATTRIBUTION_LABELS` of its origin.
+
+    The dominating path of a detection is the one that contributes most power to its cell: the
+    two-way gain of a beam steered at the detected azimuth toward the path's AoD and AoA times
+    the window response at the range offset. A detection within 0.1 m and 3 degrees of its
+    dominating path's AoD is *on* that path (single-bounce wall, scatterer, wall end or
+    multi-bounce); otherwise it is *leakage*: energy of a path seen through the beam pattern's
+    sidelobes, mostly paths with AoD != AoA (wall -> opposite wall), whose product of two
+    sidelobe gains peaks away from both angles.
+    """
+    out = np.zeros(len(dets), dtype=np.int64)
+    if len(dets) == 0 or len(paths) == 0:
+        return np.full(len(dets), 4, dtype=np.int64)
+    det = Detector(radar, DetectorConfig())
+    f = beamformers(radar, dets.z[:, 1])
+    a_r = np.conj(f) @ steering(radar, paths.aoa_az, paths.aoa_el).T
+    a_t = np.conj(np.conj(f) @ steering(radar, paths.aod_az, paths.aod_el).T)
+    rng = paths.delay_s * C0 / 2
+    win = det._window_power((dets.z[:, :1] - rng[None, :]) / radar.bin_m)
+    contrib = np.abs(a_r * a_t * paths.gain[None, :]) ** 2 * win
+    for j, i in enumerate(np.argmax(contrib, axis=1)):
+        on = abs(dets.z[j, 0] - rng[i]) < 0.1
+        on &= abs(wrap_angle(dets.z[j, 1] - paths.aod_az[i])) < np.deg2rad(3.0)
+        if not on:
+            out[j] = 4
+        elif paths.kind[i] == KIND_SCATTERER:
+            out[j] = 1
+        elif paths.kind[i] == KIND_EDGE:
+            out[j] = 2
+        else:
+            out[j] = 0 if paths.bounces[i] == 1 else 3
+    return out
+
+
+def _run_numbers(result) -> dict:
+    q = result.quality
+    return {
+        "rmse_m": result.postprocessed.rmse_run_m,
+        "gospa": float(np.mean(result.postprocessed.gospa)),
+        "landmarks": q.landmarks,
+        "reflectors": q.reflectors,
+        "scatterers": q.scatterers,
+        "ghosts": q.ghosts,
+        "walls_as_scatterers": q.walls_as_scatterers,
+        "scatterers_as_walls": q.scatterers_as_walls,
+    }
+
+
+def evaluate_raytrace(
+    scenario: Scenario,
+    out: Path,
+    presets: list[str],
+    seeds: int = 3,
+    fine_seeds: int = 1,
+    fine_positions: int | None = None,
+    seed: int = 0,
+    backend: str = "warp",
+    log=print,
+) -> dict:
+    """The paper's realistic evaluation on the full chain (module docstring); returns the
+    results document also written to ``out/results.json``."""
+    from radarmap.plotting import detections_xy, save_map_figure
+
+    out.mkdir(parents=True, exist_ok=True)
+    fe = make_frontend(backend)
+    doc: dict = {"scenario": scenario.name, "presets": presets, "steps": {}}
+    for step_m, n_seeds, tag in ((1.0, seeds, "1m"), (0.1, fine_seeds, "0.1m")):
+        paths = trace_scenario(scenario, step_m)
+        if step_m < 1.0 and fine_positions is not None:
+            paths = PathsDocument(
+                paths.carrier_hz,
+                paths.walls,
+                paths.scatterers,
+                paths.ue[:fine_positions],
+                paths.paths[:fine_positions],
+            )
+        runs: dict[str, list] = {p: [] for p in presets}
+        counts = np.zeros(len(ATTRIBUTION_LABELS), dtype=np.int64)
+        drawn = None
+        for s in range(seed, seed + n_seeds):
+            dets = sense_paths(paths, s, fe)
+            model = SingleBounceModel()
+            ue = paths.ue[:, :2]
+            scans = [
+                _scan(k, ue[k], d, model.visible_landmarks(scenario, ue[k]))
+                for k, d in enumerate(dets)
+            ]
+            if s == seed:
+                for ps, d in zip(paths.paths, dets, strict=True):
+                    counts += np.bincount(
+                        attribute_detections(ps, d, fe.radar), minlength=len(counts)
+                    )
+            for p in presets:
+                result = evaluate_run(0, s, scenario, scans, preset_config(p))
+                runs[p].append({"seed": s, **_run_numbers(result)})
+                if s == seed and p == presets[0]:
+                    drawn = result
+                log(f"{tag} seed {s} {p}: {runs[p][-1]}")
+        summary = {
+            p: {
+                k: float(np.mean([r[k] for r in rs]))
+                for k in rs[0]
+                if k != "seed" and rs[0][k] is not None
+            }
+            for p, rs in runs.items()
+        }
+        doc["steps"][tag] = {
+            "step_m": step_m,
+            "positions": len(paths.paths),
+            "seeds": list(range(seed, seed + n_seeds)),
+            "detections_by_origin": dict(zip(ATTRIBUTION_LABELS, counts.tolist(), strict=True)),
+            "runs": runs,
+            "mean": summary,
+        }
+        if drawn is not None:
+            m = summary[presets[0]]
+            xy = np.vstack(
+                [detections_xy(sc.ue_xy, sc.detections) for sc in drawn.scans if len(sc.detections)]
+            )
+            title = (
+                f"{scenario.name}, ray traced, {step_m:g} m steps ({len(paths.paths)} positions), "
+                f"preset {presets[0]}: RMSE {m['rmse_m']:.3f} m, ghosts {m['ghosts']:g}, "
+                f"walls as scatterers {m['walls_as_scatterers']:g}, "
+                f"scatterers as walls {m['scatterers_as_walls']:g}"
+            )
+            track = np.array([sc.ue_xy for sc in drawn.scans])
+            save_map_figure(out / f"fig2_{tag}.png", scenario, track, drawn.map, xy, title)
+    (out / "results.json").write_text(json.dumps(doc, indent=1) + "\n")
+    (out / "results.md").write_text(_results_markdown(doc))
+    return doc
+
+
+def _results_markdown(doc: dict) -> str:
+    lines = [
+        f"# Ray-traced evaluation: {doc['scenario']}",
+        "",
+        "Full chain: image-method tracer (<= 3 bounces, scatterers, wall-end diffraction), "
+        "180-beam IQ synthesis, OFDM correlation, detection, EK-PHD filter, post-processing. "
+        "Means over seeds (IQ noise and symbols); the paper: one triple-reflection ghost and "
+        "three walls taken for scatterers, ~10 cm landmark accuracy.",
+        "",
+        "| step | positions | seeds | preset | RMSE post [m] | GOSPA | landmarks | ghosts "
+        "| walls as scatterers | scatterers as walls |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for st in doc["steps"].values():
+        for p, m in st["mean"].items():
+            lines.append(
+                f"| {st['step_m']:g} m | {st['positions']} | {len(st['seeds'])} | {p} "
+                f"| {m['rmse_m']:.3f} | {m['gospa']:.3f} | {m['landmarks']:.1f} "
+                f"| {m['ghosts']:.1f} | {m['walls_as_scatterers']:.1f} "
+                f"| {m['scatterers_as_walls']:.1f} |"
+            )
+    lines += ["", "Detections by origin (first seed):", ""]
+    lines += ["| step | " + " | ".join(ATTRIBUTION_LABELS) + " |"]
+    lines += ["|---" * (len(ATTRIBUTION_LABELS) + 1) + "|"]
+    for st in doc["steps"].values():
+        c = st["detections_by_origin"]
+        lines.append(f"| {st['step_m']:g} m | " + " | ".join(str(c[k]) for k in c) + " |")
+    lines += [
+        "",
+        "A ghost lies (median over its samples) more than 0.5 m from every true wall and "
+        "scatterer; a misclassified landmark is of the other type than the true landmarks "
+        "nearest to its samples (`radarmap.evaluation.map_quality`). RMSE and GOSPA (c = 1 m, "
+        "p = 2) are per step against the visible single-bounce truth, pooled over the run. "
+        "Leakage (paths with AoD != AoA through the beam sidelobes) is what the detector's "
+        "leakage test (`radarmap/radar/detection.py`, *Leakage*) leaves; the IQ noise is "
+        "30-80 dB below the echoes, so seeds differ by micrometres and the spread over seeds "
+        "is negligible. Command: `radarmap evaluate-raytrace --out DIR`.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _cmd_evaluate_raytrace(args: argparse.Namespace) -> int:
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()]
+    for p in presets:
+        if p not in PRESETS:
+            raise SystemExit(f"--presets: unknown preset {p!r}; one of {sorted(PRESETS)}")
+    evaluate_raytrace(
+        load_scenario(args.scenario),
+        Path(args.out),
+        presets,
+        args.seeds,
+        args.fine_seeds,
+        args.fine_positions,
+        args.seed,
+        args.backend,
+    )
+    print((Path(args.out) / "results.md").read_text(), end="")
+    print(f"wrote {args.out}/fig2_1m.png, fig2_0.1m.png, results.md, results.json")
+    return 0
+
+
 def _cmd_trace(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     doc = trace_scenario(scenario, args.step, TracerConfig(max_bounces=args.max_bounces))
@@ -229,7 +444,7 @@ def _cmd_sense(args: argparse.Namespace) -> int:
 
 def _cmd_map(args: argparse.Namespace) -> int:
     scans = read_detections(args.detections)
-    config = PhdConfig()
+    config = preset_config(args.preset)
     history = run_filter(scans, config)
     estimate = postprocess(history, config)
     Path(args.output).write_text(json.dumps(estimate.to_dict(), indent=1) + "\n")
@@ -292,4 +507,40 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     mp.add_argument("detections", help="detections.jsonl from `radarmap sense`")
     mp.add_argument("-o", "--output", required=True, metavar="MAP.json")
+    mp.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="raytrace",
+        help="filter parameters (default raytrace: Sigma matched to the front end's accuracy; "
+        "'paper' for the paper's values)",
+    )
     mp.set_defaults(func=_cmd_map)
+
+    ev = subparsers.add_parser(
+        "evaluate-raytrace",
+        help="the paper's realistic evaluation (Fig. 2) on the full ray-traced chain",
+        description="Trace the scenario at 1 m and 0.1 m steps, sense every position (IQ "
+        "synthesis, correlation, detection) for several seeds, map with several filter "
+        "presets, and write fig2_1m.png, fig2_0.1m.png, results.md and results.json.",
+    )
+    ev.add_argument("scenario", nargs="?", default="corridor", help="scenario (default corridor)")
+    ev.add_argument("--out", default="docs/results/raytrace", metavar="DIR")
+    ev.add_argument("--seeds", type=int, default=3, metavar="N", help="seeds at 1 m (default 3)")
+    ev.add_argument(
+        "--fine-seeds", type=int, default=1, metavar="N", help="seeds at 0.1 m (default 1)"
+    )
+    ev.add_argument(
+        "--fine-positions",
+        type=int,
+        default=None,
+        metavar="N",
+        help="only the first N positions of the 0.1 m track (default: all)",
+    )
+    ev.add_argument(
+        "--presets",
+        default="raytrace,tuned,matched,paper",
+        help="comma-separated filter presets; the first is drawn (default %(default)s)",
+    )
+    ev.add_argument("--seed", type=int, default=0, help="first seed")
+    ev.add_argument("--backend", choices=["warp", "numpy"], default="warp")
+    ev.set_defaults(func=_cmd_evaluate_raytrace)

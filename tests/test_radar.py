@@ -19,6 +19,7 @@ from radarmap.radar import (
     wall_echo,
 )
 from radarmap.radar.array import beam_gains, beamformers, element_directivity
+from radarmap.radar.detection import Detector
 
 wp.config.quiet = True
 SMALL = RadarConfig(n_subcarriers=396, n_symbols=2)
@@ -92,3 +93,59 @@ def test_ghost_behind_a_nearer_stronger_echo_is_dropped():
     )
     kept = suppress_ghosts(dets, DetectorConfig())
     np.testing.assert_array_equal(kept.z, z[[0, 2, 3]])
+
+
+def test_l1_estimator_matches_a_single_path():
+    from radarmap.radar.sparse import L1Config, l1_estimates
+
+    cfg = RadarConfig(n_symbols=1)
+    fe = Frontend(cfg, backend="numpy")
+    sweep = synthesize_sweep(wall_echo(3.3, 0.7), cfg, np.random.default_rng(2))
+    h, r = correlate(sweep.y, sweep.x, cfg, "numpy")
+    det = Detector(cfg)
+    dets = det.detect(h, r)
+    z = l1_estimates(det, h, dets, L1Config(iterations=100))
+    assert len(z) >= 1
+    best = z[np.argmin(np.abs(z[:, 0] - 3.3))]
+    assert abs(best[0] - 3.3) < 0.01 and abs(wrap_angle(best[1] - 0.7)) < np.deg2rad(0.3)
+    assert fe.radar is cfg
+
+
+def _two_way(d_m: float, aod: float, aoa: float, gain: complex) -> PathSet:
+    tau = 2.0 * d_m / C0
+    return PathSet(
+        delay_s=np.array([tau]),
+        gain=np.array([gain * np.exp(-2j * np.pi * 30e9 * tau)]),
+        aod_az=np.array([aod]),
+        aod_el=np.zeros(1),
+        aoa_az=np.array([aoa]),
+        aoa_el=np.zeros(1),
+        bounces=np.full(1, 2),
+        first_hit=np.zeros((1, 3)),
+        kind=np.zeros(1, dtype=np.int64),
+    )
+
+
+def test_leakage_of_a_wall_to_wall_double_bounce_is_dropped():
+    # A corridor 2.2 m wide: both walls 1.1 m away, and the double bounce south -> north wall
+    # (and its time reverse) at 2.2 m with AoD != AoA, seen only through the beam sidelobes.
+    g = abs(wall_echo(2.2, 0.0).gain[0])
+    up, down = np.pi / 2, -np.pi / 2
+    paths = PathSet.concat(
+        [
+            wall_echo(1.1, up),
+            wall_echo(1.1, down),
+            _two_way(2.2, down, up, g),
+            _two_way(2.2, up, down, g),
+        ]
+    )
+    cfg = RadarConfig(n_symbols=1)
+    off = Frontend(cfg, Detector(cfg, DetectorConfig(leakage_suppression=False)), "numpy")
+    on = Frontend(cfg, Detector(cfg), "numpy")
+    leaky = off.sense(paths, np.random.default_rng(1))
+    clean = on.sense(paths, np.random.default_rng(1))
+    assert (np.abs(leaky.z[:, 0] - 2.2) < 0.15).sum() >= 2  # sidelobe leakage is detected
+    assert not (np.abs(clean.z[:, 0] - 2.2) < 0.15).any()
+    for az in (up, down):
+        err = np.hypot(clean.z[:, 0] - 1.1, wrap_angle(clean.z[:, 1] - az))
+        assert err.min() < 0.02

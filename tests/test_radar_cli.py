@@ -76,3 +76,21 @@ def test_scans_from_sionna_paths():
         idx = [list(scan.truth.source).index(s) for s in src]
         rel = scan.truth.xy[idx] - scan.ue_xy
         np.testing.assert_allclose(z[:, 0], np.hypot(rel[:, 0], rel[:, 1]), atol=0.05)
+
+
+def test_raytrace_preset_and_detection_attribution():
+    from radarmap.filter.config import preset_config
+    from radarmap.frontend_cli import ATTRIBUTION_LABELS, attribute_detections, make_frontend
+    from radarmap.propagation import trace
+
+    cfg = preset_config("raytrace")
+    np.testing.assert_allclose(np.diag(cfg.measurement_cov), [0.05**2, np.deg2rad(1.0) ** 2])
+    assert cfg.gate_threshold == preset_config("tuned").gate_threshold
+    sc = scenario_from_dict(ROOM)
+    fe = make_frontend("numpy")
+    paths = trace(sc, [1.0, 2.0])
+    dets = fe.sense(paths, np.random.default_rng(0))
+    origin = attribute_detections(paths, dets, fe.radar)
+    assert len(origin) == len(dets)
+    labels = {ATTRIBUTION_LABELS[i] for i in origin}
+    assert "single-bounce wall" in labels and "scatterer" in labels

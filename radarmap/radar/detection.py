@@ -42,6 +42,31 @@ ghosts are palindromic chains such as wall -> opposite wall -> wall, seen *behin
 echo in the same direction. A detection is dropped as a ghost when a stronger detection lies
 within ``shadow_angle`` of its azimuth at a range shorter by more than ``shadow_gap``: the
 nearer surface shadows everything behind it (no transmission is modelled).
+
+**Leakage** (:meth:`Detector.suppress_leakage`, the most frequent artefact on ray-traced
+data). Detections attributed to the path dominating their cell
+(:func:`radarmap.frontend_cli.attribute_detections`) show that without this step about half
+of all detections on the corridor are energy of paths with AoD != AoA seen through the two-way
+beam pattern's sidelobes. The strongest is the double bounce wall -> opposite wall (AoD -90,
+AoA +90 deg, range = corridor width): the product of two sidelobe gains peaks at fixed beam
+offsets (+-14, +-40, +-65 deg from the walls' normals), 30-35 dB below the wall echoes, and
+its local shape fits the AoD = AoA pattern to ``rho ~ 0.99``, so ``min_fit`` does not reject
+it; the triple bounce wall -> end wall -> opposite wall (AoD = -AoA) is the paper's
+triple-reflection ghost. By reciprocity a non-palindromic chain is always seen in both orders
+with the same gain, so at its range bin the whole 180-beam profile is ``c * 2 Re(G_b(phi_1)
+conj G_b(phi_2))`` with ``G_b = f_b^H a``, where a real target gives ``c |G_b(phi)|^2``. Each
+detection, strongest first, is tested on the full profile at its range after projecting out
+the symmetric atoms of the detections already accepted within ``leakage_context_bins``: it is
+dropped when the best pair atom (1 degree grid, ``phi_1`` and ``phi_2`` at least
+``leakage_min_split_deg`` = 20 degrees apart) explains more than ``leakage_margin`` = 2 times
+the energy its own symmetric atom explains, and leaves less than ``leakage_peak_fraction`` of
+the power at the detection's beam +-1. On the corridor at 1 m this removes ~85 % of the
+leakage detections (220 -> 30) and no true wall, scatterer or wall-end detection; the pair
+atoms of truly separate leakage score 10-4000 times the symmetric atom, true targets at most
+~1 (near-symmetric pairs, excluded by the 20 degree split). Still open: at 0.1 m steps the
+two remaining ghosts are the sidelobe (about 25 degrees off) of the palindromic triple bounce
+wall -> opposite wall -> wall (AoD = AoA = the wall normal, 3.2-3.4 m), whose main lobe is
+shadowed by the near wall; neither the pair test nor sidelobe masking removes them.
 """
 
 from __future__ import annotations
@@ -74,6 +99,12 @@ class DetectorConfig:
     ghost_suppression: bool = True
     shadow_angle_rad: float = float(np.deg2rad(4.0))
     shadow_gap_m: float = 0.3
+    leakage_suppression: bool = True
+    leakage_grid_deg: float = 1.0
+    leakage_min_split_deg: float = 20.0
+    leakage_margin: float = 2.0
+    leakage_peak_fraction: float = 0.2
+    leakage_context_bins: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -241,7 +272,80 @@ class Detector:
         cov[:, 1, 1] = var_a + cfg.angle_floor_rad**2
         dets = Detections(np.column_stack((kappa * radar.bin_m, phi)), cov, snr, bi, ki, rho)
         dets = dets.select(np.flatnonzero(keep)[: cfg.max_detections])
+        if cfg.leakage_suppression:
+            dets = self.suppress_leakage(h, dets)
         return suppress_ghosts(dets, cfg) if cfg.ghost_suppression else dets
+
+    def _pair_atoms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Symmetric atoms ``|G_b(phi)|^2`` ``(B, A)`` on the leakage grid, and the asymmetric
+        time-reversed pair atoms ``2 Re(G_b(phi_1) conj G_b(phi_2))`` ``(P, B)`` float32 with
+        their grid indices ``(P, 2)`` (built once)."""
+        if not hasattr(self, "_pairs"):
+            cfg = self.config
+            grid = np.deg2rad(np.arange(-180.0, 180.0, cfg.leakage_grid_deg))
+            g = beam_gains(self.radar, self.f, grid)  # (B, A)
+            n = len(grid)
+            i, j = np.triu_indices(n, 1)
+            split = np.minimum(j - i, n - (j - i)) * cfg.leakage_grid_deg
+            i, j = i[split >= cfg.leakage_min_split_deg], j[split >= cfg.leakage_min_split_deg]
+            atoms = np.empty((len(i), g.shape[0]), dtype=np.float32)
+            for lo in range(0, len(i), 8192):
+                sl = slice(lo, lo + 8192)
+                atoms[sl] = (2.0 * np.real(g[:, i[sl]] * np.conj(g[:, j[sl]]))).T
+            self._pairs = (np.abs(g) ** 2, atoms, np.column_stack((i, j)))
+            self._pair_norms = np.einsum("pb,pb->p", atoms, atoms).astype(np.float64)
+        return self._pairs
+
+    def suppress_leakage(self, h: np.ndarray, dets: Detections) -> Detections:
+        """Drop detections that a time-reversed pair of paths with AoD != AoA explains (module
+        docstring, *Leakage*); strongest first, each tested against the profile left after the
+        accepted detections near its range."""
+        if len(dets) == 0:
+            return dets
+        cfg, radar, n_b = self.config, self.radar, len(self.beams)
+        sym, atoms, _ = self._pair_atoms()
+        norms = self._pair_norms
+        kappa = dets.z[:, 0] / radar.bin_m
+        n = np.arange(radar.n_subcarriers)
+        e = np.exp(2j * np.pi * n[:, None] * kappa[None, :] / radar.n_fft) * self._w[:, None]
+        prof = (h.astype(np.complex128) @ e).T / self._wsum  # (D, B): r_b(kappa_d)
+        step = np.deg2rad(cfg.leakage_grid_deg)
+        accepted: list[int] = []
+        keep = np.ones(len(dets), dtype=bool)
+        for d in range(len(dets)):
+            p = prof[d]
+            near = [a for a in accepted if abs(kappa[a] - kappa[d]) <= cfg.leakage_context_bins]
+            cols = [sym[:, round((dets.z[a, 1] + np.pi) / step) % sym.shape[1]] for a in near]
+            s = np.column_stack(cols) if cols else np.zeros((n_b, 0))
+            own = sym[:, round((dets.z[d, 1] + np.pi) / step) % sym.shape[1]]
+
+            def residual(basis: np.ndarray, p: np.ndarray = p) -> np.ndarray:
+                if basis.shape[1] == 0:
+                    return p
+                coef, *_ = np.linalg.lstsq(basis, p, rcond=None)
+                return p - basis @ coef
+
+            r0 = residual(s)
+            ar = atoms @ np.column_stack((r0.real, r0.imag)).astype(np.float32)
+            if s.shape[1]:
+                gram = np.linalg.inv(s.T @ s)
+                a_s = atoms @ s.astype(np.float32)
+                proj = np.einsum("pi,ij,pj->p", a_s, gram, a_s)
+            else:
+                proj = 0.0
+            metric = np.sum(ar.astype(np.float64) ** 2, axis=1) / np.maximum(norms - proj, 1e-30)
+            best = int(np.argmax(metric))
+            own_r = residual(s, own.astype(np.complex128)).real
+            own_metric = np.abs(own_r @ r0) ** 2 / max(float(own_r @ own_r), 1e-30)
+            local = (int(dets.beam[d]) + np.arange(-1, 2)) % n_b
+            r1 = residual(np.column_stack((s, atoms[best].astype(np.float64))))
+            explained = np.sum(np.abs(r1[local]) ** 2) < cfg.leakage_peak_fraction * np.sum(
+                np.abs(r0[local]) ** 2
+            )
+            keep[d] = not (metric[best] > cfg.leakage_margin * own_metric and explained)
+            if keep[d]:
+                accepted.append(d)
+        return dets.select(keep)
 
 
 def suppress_ghosts(dets: Detections, cfg: DetectorConfig) -> Detections:
