@@ -44,11 +44,13 @@ def _add_filter_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--preset",
         choices=sorted(PRESETS),
-        default="paper",
+        default=None,
         help="filter parameters: 'paper' = every value of the paper, Sigma = diag(0.1 m^2, "
-        "0.01 rad^2) (default, as the paper ran it); 'matched' = the same with the data's "
-        "noise diag(0.01, 0.001); 'tuned' = radarmap's settings (matched noise, 99.9 %% gate, "
-        "merging U = 4, wall on type ties)",
+        "0.01 rad^2) (the default for the single-bounce model, as the paper ran it); "
+        "'matched' = the same with the data's noise diag(0.01, 0.001); 'tuned' = radarmap's "
+        "settings (matched noise, 99.9 %% gate, merging U = 4, head-on points are walls); "
+        "'raytrace' = tuned with Sigma = diag((5 cm)^2, (1 deg)^2), the front end's accuracy "
+        "(the default for --model raytrace and paths files)",
     )
     group.add_argument(
         "--jacobian",
@@ -109,6 +111,8 @@ def _scan_source(args: argparse.Namespace) -> tuple[Scenario, ScanSource, float,
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     scenario, source, step_m, model_name = _scan_source(args)
+    if args.preset is None:
+        args.preset = "paper" if model_name == "single-bounce" else "raytrace"
     config = _config_from_args(args)
     on_run = _progress(not args.quiet)(f"{scenario.name} @ {step_m:g} m", args.runs)
     results = monte_carlo(scenario, source, args.runs, args.seed, config, on_run)
