@@ -10,6 +10,7 @@ from radarmap.filter.config import PRESETS
 
 BACKENDS = ("numpy", "vectorized", "warp")
 ZENOH_MODES = ("peer", "client", "off")
+FSYNC_POLICIES = ("always", "interval", "never")
 
 
 def _env_bool(value: str) -> bool:
@@ -52,6 +53,14 @@ class ServiceConfig:
     shutdown_grace_s: float = 10.0
     log_level: str = "INFO"
     log_json: bool = True
+    state_dir: str | None = None  # None: in-memory only (nothing survives a restart)
+    fsync: str = "interval"  # always, interval (group commit) or never
+    fsync_interval_ms: float = 5.0
+    snapshot_interval_s: float = 30.0
+    tokens_file: str | None = None  # None: no token authorisation
+    tls_cert: str | None = None  # None: no TLS
+    tls_key: str | None = None
+    tls_client_ca: str | None = None  # set: mutual TLS (client certificates required)
 
     def validate(self) -> ServiceConfig:
         """Raise ValueError naming the setting when one is out of range."""
@@ -79,6 +88,19 @@ class ServiceConfig:
             raise ValueError("batch_linger_ms: must be >= 0")
         if not self.shutdown_grace_s >= 0:
             raise ValueError("shutdown_grace_s: must be >= 0")
+        if self.fsync not in FSYNC_POLICIES:
+            raise ValueError(f"fsync: must be one of {FSYNC_POLICIES}, got {self.fsync!r}")
+        if not self.fsync_interval_ms >= 0:
+            raise ValueError("fsync_interval_ms: must be >= 0")
+        if not self.snapshot_interval_s > 0:
+            raise ValueError("snapshot_interval_s: must be > 0")
+        for name in ("state_dir", "tokens_file", "tls_cert", "tls_key", "tls_client_ca"):
+            if getattr(self, name) == "":
+                setattr(self, name, None)
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert, tls_key: set both (TLS) or neither")
+        if self.tls_client_ca is not None and self.tls_cert is None:
+            raise ValueError("tls_client_ca: needs tls_cert and tls_key (mutual TLS)")
         return self
 
 
@@ -106,6 +128,18 @@ _HELP = {
     "shutdown_grace_s": "on SIGTERM: grace period for in-flight RPCs",
     "log_level": "log level (DEBUG, INFO, WARNING, ...)",
     "log_json": "structured JSON logs on stderr (false: plain text)",
+    "state_dir": "directory of the durable state (write-ahead log + snapshots); unset: "
+    "in-memory only, nothing survives a restart (docs/operations.md)",
+    "fsync": "with --state-dir: always (fsync per record, shared by concurrent ones), "
+    "interval (group commit every --fsync-interval-ms) or never (page cache only)",
+    "fsync_interval_ms": "with --fsync interval: at most one fsync per WAL shard per this many ms",
+    "snapshot_interval_s": "with --state-dir: snapshot changed devices and compact the log "
+    "every this many seconds",
+    "tokens_file": "JSON tokens file (operator and per-device tokens); unset: no "
+    "authorisation (docs/operations.md)",
+    "tls_cert": "PEM server certificate (with --tls-key): serve gRPC over TLS",
+    "tls_key": "PEM private key of --tls-cert",
+    "tls_client_ca": "PEM CA of client certificates: mutual TLS (clients must present one)",
 }
 
 

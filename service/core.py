@@ -64,6 +64,10 @@ class Draining(ServiceError):  # noqa: N818
     pass
 
 
+class StorageUnavailable(ServiceError):  # noqa: N818
+    """The durable state failed (or is being recovered): nothing new can be acknowledged."""
+
+
 def make_stepper_factory(backend: str) -> Callable[[PhdConfig], object]:
     """A constructor ``config -> stepper`` for the backend; radarmap.kernels only for warp."""
     if backend == "numpy":
@@ -115,6 +119,8 @@ class Device:
         self.rejected = 0
         self.deleted = False
         self.watchers: set[asyncio.Event] = set()
+        self.last_ticket: tuple[int, int] | None = None  # its latest WAL record (durable state)
+        self.snapshot_steps = -1  # filter steps of its latest written snapshot
         self._full_cache: tuple[int, types_pb2.DeviceMap] | None = None
 
     # -- worker thread -------------------------------------------------------------------
@@ -289,6 +295,7 @@ class AcceptResult:
     duplicate: bool
     created: bool
     future: asyncio.Future | None
+    ticket: tuple[int, int] | None = None  # WAL record to wait for before acknowledging
 
 
 class Stats:
@@ -331,6 +338,12 @@ class MappingCore:
         self._task: asyncio.Task | None = None
         self._closing = False
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="radarmap-step")
+        # durable state (radarmap.service.durability.StateStore), None: in-memory only
+        self.store = None
+        self.storage_error: str | None = None  # set once the store failed: refuse new work
+        self.recovering = False  # replaying the log: only replayed batches are accepted
+        self.on_storage_failure: Callable[[], None] | None = None
+        self.last_delete_ticket: tuple[int, int] | None = None
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> None:
@@ -362,9 +375,11 @@ class MappingCore:
             raise DeviceExists(
                 f"device_id: {device_id!r} exists with a different config (use replace)"
             )
+        self._check_storage()
         if existing is not None:
             self.delete_device(device_id)
         device = Device(device_id, config, self.config.history_steps, auto=False)
+        self._log_create(device)
         self.devices[device_id] = device
         log.info("device created", extra={"device_id": device_id, "replace": replace})
         return device, True
@@ -376,9 +391,15 @@ class MappingCore:
         return device
 
     def delete_device(self, device_id: str) -> int:
-        device = self.devices.pop(device_id, None)
+        """Delete a device; with a store, ``last_delete_ticket`` is its DELETE record."""
+        device = self.devices.get(device_id)
         if device is None:
             raise DeviceNotFound(f"device_id: no device {device_id!r}")
+        self.last_delete_ticket = None
+        if self.store is not None:
+            self._check_storage()
+            self.last_delete_ticket = self._logged(lambda: self.store.log_delete(device_id))
+        del self.devices[device_id]
         device.deleted = True
         discarded = len(device.pending)
         for _, fut in device.pending:
@@ -392,11 +413,80 @@ class MappingCore:
         log.info("device deleted", extra={"device_id": device_id, "discarded": discarded})
         return discarded
 
+    # -- durable state (loop thread) -----------------------------------------------------
+    def _check_storage(self) -> None:
+        """Refuse new work once the store failed, and while the log is being replayed."""
+        if self.storage_error is not None:
+            raise StorageUnavailable(self.storage_error)
+        if self.recovering:
+            raise StorageUnavailable("the service is recovering its durable state; retry")
+
+    def storage_failed(self, exc: Exception) -> StorageUnavailable:
+        """Record a failure of the durable state (the service then refuses new work)."""
+        if self.storage_error is None:
+            state_dir = getattr(self.store, "state_dir", "?")
+            self.storage_error = (
+                f"durable state in {state_dir!r} failed ({exc}); refusing new work: "
+                "fix the disk and restart the service"
+            )
+            log.error("durable state failed", extra={"state_dir": state_dir, "error": str(exc)})
+            if self.on_storage_failure is not None:
+                try:
+                    self.on_storage_failure()
+                except Exception:
+                    log.exception("on_storage_failure failed")
+        return StorageUnavailable(self.storage_error)
+
+    def _logged(self, append: Callable[[], tuple[int, int]]) -> tuple[int, int]:
+        """Run one store append; a DurabilityError becomes StorageUnavailable."""
+        from radarmap.service.durability import DurabilityError
+
+        try:
+            return append()
+        except DurabilityError as exc:
+            raise self.storage_failed(exc) from exc
+
+    def _log_create(self, device: Device) -> None:
+        if self.store is not None:
+            store = self.store
+            device.last_ticket = self._logged(
+                lambda: store.log_create(
+                    device.device_id, device.config, device.auto_created, device.created_ns
+                )
+            )
+
+    async def wait_durable(self, ticket: tuple[int, int] | None) -> None:
+        """Return once the WAL record ``ticket`` is durable (per the fsync policy); raise
+        StorageUnavailable when the store failed before it was."""
+        if ticket is None or self.store is None:
+            return
+        from radarmap.service.durability import DurabilityError
+
+        try:
+            await self.store.wait_async(ticket)
+        except DurabilityError as exc:
+            raise self.storage_failed(exc) from exc
+
     # -- ingestion (loop thread) ---------------------------------------------------------
-    def accept(self, batch: ValidBatch, want_future: bool = False) -> AcceptResult:
-        """The one ingestion path: seq rules, auto-create, enqueue. Raises ServiceError."""
+    def accept(
+        self,
+        batch: ValidBatch,
+        want_future: bool = False,
+        raw: bytes | Callable[[], bytes] | None = None,
+        replay: bool = False,
+    ) -> AcceptResult:
+        """The one ingestion path: seq rules, auto-create, log, enqueue. Raises ServiceError.
+
+        With a store, an accepted (not duplicate) batch is logged before it is enqueued:
+        ``raw`` is its serialized DetectionBatch (or a callable returning it) and the result's
+        ``ticket`` is what to wait for (:meth:`wait_durable`) before acknowledging it; a
+        duplicate's ticket is the device's latest record. ``replay``: a batch recovered from
+        the log (not logged again, no pending limit).
+        """
         if not self.accepting:
             raise Draining("the service is shutting down")
+        if not replay:
+            self._check_storage()
         device = self.devices.get(batch.device_id)
         created = False
         if device is None:
@@ -407,6 +497,7 @@ class MappingCore:
             device = Device(
                 batch.device_id, self.default_config, self.config.history_steps, auto=True
             )
+            self._log_create(device)
             self.devices[batch.device_id] = device
             created = True
             log.info("device auto-created", extra={"device_id": batch.device_id})
@@ -416,12 +507,18 @@ class MappingCore:
             if seq in device.recent_set:
                 device.duplicates += 1
                 self.stats.duplicates += 1
-                return AcceptResult(True, created, None)
+                return AcceptResult(True, created, None, device.last_ticket)
             device.rejected += 1
             raise StaleSeq(f"batch.seq: {seq} is older than the device's last accepted seq {last}")
-        if len(device.pending) >= self.config.max_pending_per_device:
+        if not replay and len(device.pending) >= self.config.max_pending_per_device:
             device.rejected += 1
             raise Overloaded(f"device {batch.device_id!r} has too many pending batches")
+        if self.store is not None and not replay:
+            store = self.store
+            data = raw() if callable(raw) else raw
+            if data is None:
+                raise ValueError("accept: raw bytes are needed to log a batch")
+            device.last_ticket = self._logged(lambda: store.log_batch(device.device_id, seq, data))
         device.last_accepted = seq
         device.recent.append(seq)
         device.recent_set.add(seq)
@@ -435,7 +532,7 @@ class MappingCore:
         self.stats.accepted += 1
         if self._wake is not None:
             self._wake.set()
-        return AcceptResult(False, created, fut)
+        return AcceptResult(False, created, fut, device.last_ticket)
 
     # -- the step loop -------------------------------------------------------------------
     async def _run(self) -> None:

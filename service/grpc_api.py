@@ -16,7 +16,9 @@ from radarmap.service.core import (
     Overloaded,
     ServiceError,
     StaleSeq,
+    StorageUnavailable,
 )
+from radarmap.service.durability import DurabilityError
 from radarmap.service.validation import (
     ValidationError,
     check_device_id,
@@ -36,6 +38,8 @@ _CODES: dict[type, grpc.StatusCode] = {
     StaleSeq: grpc.StatusCode.FAILED_PRECONDITION,
     Overloaded: grpc.StatusCode.RESOURCE_EXHAUSTED,
     Draining: grpc.StatusCode.UNAVAILABLE,
+    StorageUnavailable: grpc.StatusCode.UNAVAILABLE,
+    DurabilityError: grpc.StatusCode.UNAVAILABLE,
 }
 
 
@@ -62,6 +66,7 @@ class MappingServicer(pb_grpc.MappingServiceServicer):
             check_device_id(request.device_id)
             config = phd_config_from_proto(request.config if request.HasField("config") else None)
             device, created = self.core.create_device(request.device_id, config, request.replace)
+            await self.core.wait_durable(device.last_ticket)
         except (ValidationError, ServiceError) as exc:
             await self._fail(context, exc)
         return pb.CreateDeviceResponse(device=device.info_proto(), created=created)
@@ -69,7 +74,10 @@ class MappingServicer(pb_grpc.MappingServiceServicer):
     async def PushBatch(self, request, context):
         try:
             batch = validate_batch(request.batch, "batch", self.core.config.max_detections)
-            result = self.core.accept(batch, want_future=request.wait_for_step)
+            result = self.core.accept(
+                batch, want_future=request.wait_for_step, raw=request.batch.SerializeToString
+            )
+            await self.core.wait_durable(result.ticket)  # acknowledge only what is kept
             applied = False
             if result.future is not None:
                 applied = bool(await result.future)
@@ -86,27 +94,49 @@ class MappingServicer(pb_grpc.MappingServiceServicer):
     async def StreamBatches(self, request_iterator, context):
         accepted = duplicates = created = 0
         index = 0
+        tickets: dict[int, tuple[int, int]] = {}  # shard -> highest ticket
         max_det = self.core.config.max_detections
         accept = self.core.accept
         try:
             async for message in request_iterator:
                 for raw in message.batches:
-                    result = accept(validate_batch(raw, f"batches[{index}]", max_det))
+                    result = accept(
+                        validate_batch(raw, f"batches[{index}]", max_det),
+                        raw=raw.SerializeToString,
+                    )
                     index += 1
                     if result.duplicate:
                         duplicates += 1
                     else:
                         accepted += 1
                     created += result.created
+                    t = result.ticket
+                    if t is not None and t > tickets.get(t[0], (t[0], 0)):
+                        tickets[t[0]] = t
+            await self._wait_all(tickets)
         except (ValidationError, ServiceError) as exc:
             if isinstance(exc, (ValidationError, StaleSeq, Overloaded)):
                 self.core.stats.grpc_rejected += 1
+            if not isinstance(exc, StorageUnavailable):
+                try:  # the abort acknowledges the batches before the bad one: keep them first
+                    await self._wait_all(tickets)
+                except StorageUnavailable as failed:
+                    exc = failed
+            if isinstance(exc, StorageUnavailable):
+                await context.abort(
+                    _code(exc), f"{exc} (none of this stream's batches is acknowledged)"
+                )
             await context.abort(
                 _code(exc), f"{exc} (the {accepted + duplicates} batches before it were accepted)"
             )
         return pb.StreamBatchesResponse(
             accepted=accepted, duplicates=duplicates, devices_created=created
         )
+
+    async def _wait_all(self, tickets: dict[int, tuple[int, int]]) -> None:
+        """Wait for the highest record of each WAL shard a stream wrote to."""
+        for ticket in tickets.values():
+            await self.core.wait_durable(ticket)
 
     async def GetMap(self, request, context):
         try:
@@ -151,6 +181,7 @@ class MappingServicer(pb_grpc.MappingServiceServicer):
     async def DeleteDevice(self, request, context):
         try:
             discarded = self.core.delete_device(request.device_id)
+            await self.core.wait_durable(self.core.last_delete_ticket)
         except ServiceError as exc:
             await self._fail(context, exc)
         return pb.DeleteDeviceResponse(discarded_batches=discarded)

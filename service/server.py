@@ -4,8 +4,20 @@ Shutdown (SIGTERM or SIGINT, or :meth:`Service.request_stop`):
 1. health -> NOT_SERVING, new batches refused (UNAVAILABLE), Zenoh subscriber undeclared;
 2. in-flight RPCs get ``shutdown_grace_s`` to finish (the step loop keeps running, so a
    PushBatch with wait_for_step still completes);
-3. every accepted batch is applied and its map published; then Zenoh closes and the
-   process exits 0.
+3. every accepted batch is applied and its map published; then Zenoh closes;
+4. with ``--state-dir``: every device is snapshotted, the log compacted and closed (a restart
+   then restores the maps without replaying anything); the process exits 0.
+
+Durable state (``--state-dir``, docs/operations.md): at start the state directory is recovered
+(snapshots restored, logged batches replayed through the normal step path without being logged
+again, all applied) before health turns SERVING; every accepted batch is logged before it is
+enqueued, and PushBatch / StreamBatches / CreateDevice / DeleteDevice reply only once their
+records are durable; a periodic task snapshots changed devices and compacts the log. After a
+failure of the store, new work is refused with UNAVAILABLE.
+
+Security (docs/operations.md): ``--tokens-file`` turns on token authorisation, ``--tls-cert`` /
+``--tls-key`` TLS (mutual with ``--tls-client-ca``); a loud warning is logged when the address
+is beyond loopback without both.
 """
 
 from __future__ import annotations
@@ -13,6 +25,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 import signal
 import sys
 import threading
@@ -24,10 +37,18 @@ from grpc_reflection.v1alpha import reflection
 
 from radarmap.filter import PhdConfig
 from radarmap.service import config as service_config
+from radarmap.service.auth import Authorizer, server_credentials
 from radarmap.service.config import ServiceConfig
-from radarmap.service.core import MappingCore
-from radarmap.service.grpc_api import MappingServicer
+from radarmap.service.core import Device, MappingCore, ServiceError
+from radarmap.service.durability import (
+    DurabilityError,
+    StateStore,
+    capture_device,
+    restore_device,
+)
 from radarmap.service.logs import setup_logging
+from radarmap.service.secure import add_port, servicer_and_interceptors
+from radarmap.service.validation import ValidationError, validate_batch
 from radarmap_client.v1 import mapping_service_pb2 as pb
 from radarmap_client.v1 import mapping_service_pb2_grpc as pb_grpc
 
@@ -51,48 +72,216 @@ class Service:
         self.server: grpc.aio.Server | None = None
         self.health = health.aio.HealthServicer()
         self.bridge = None
+        self.store: StateStore | None = None
+        self.recovered: dict[str, int] | None = None  # what the last start recovered
         self._stop: asyncio.Event | None = None
+        self._snapshot_task: asyncio.Task | None = None
         self.loop: asyncio.AbstractEventLoop | None = None
 
     async def start(self) -> None:
         self.loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
+        cfg = self.cfg
+        if cfg.state_dir is not None:  # before anything listens: an unusable dir is fatal
+            self.store = StateStore(
+                cfg.state_dir, fsync=cfg.fsync, interval_ms=cfg.fsync_interval_ms
+            )
+            recovery = await self.loop.run_in_executor(None, self._open_store)
+            self.core.store = self.store
+        authorizer = Authorizer.from_file(cfg.tokens_file) if cfg.tokens_file else None
+        servicer, interceptors = servicer_and_interceptors(self.core, authorizer)
         server = grpc.aio.server(
+            interceptors=interceptors,
             options=[
                 ("grpc.so_reuseport", 0),
                 ("grpc.max_receive_message_length", 16 * 1024 * 1024),
-            ]
+            ],
         )
-        pb_grpc.add_MappingServiceServicer_to_server(MappingServicer(self.core), server)
+        pb_grpc.add_MappingServiceServicer_to_server(servicer, server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         for name in ("", SERVICE_NAME):
             await self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
         reflection.enable_server_reflection(
             (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server
         )
-        self.grpc_port = server.add_insecure_port(self.cfg.grpc_address)
+        creds = (
+            server_credentials(cfg.tls_cert, cfg.tls_key, cfg.tls_client_ca)
+            if cfg.tls_cert
+            else None
+        )
+        auth_on = authorizer is not None and authorizer.enabled
+        self.grpc_port = add_port(server, cfg.grpc_address, creds, auth_on)
         if not self.grpc_port:
-            raise RuntimeError(f"grpc_address: cannot listen on {self.cfg.grpc_address}")
+            raise RuntimeError(f"grpc_address: cannot listen on {cfg.grpc_address}")
         self.server = server
         self.core.start()
-        if self.cfg.zenoh_mode != "off":
+        if self.store is not None:
+            # health stays NOT_SERVING and pushes get UNAVAILABLE until the replay is applied
+            self.core.recovering = True
+            await server.start()
+            await self._replay(recovery)
+            self.core.recovering = False
+            self.core.on_storage_failure = self._on_storage_failure
+            self._snapshot_task = self.loop.create_task(self._snapshot_loop(), name="snapshots")
+        if cfg.zenoh_mode != "off":
             from radarmap.service.zenoh_bridge import ZenohBridge
 
-            self.bridge = ZenohBridge(self.core, self.cfg, self.loop)
+            self.bridge = ZenohBridge(self.core, cfg, self.loop)
             self.bridge.open()
-        await server.start()
+        if self.store is None:
+            await server.start()
         for name in ("", SERVICE_NAME):
             await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
-        host = self.cfg.grpc_address.rsplit(":", 1)[0]
+        host = cfg.grpc_address.rsplit(":", 1)[0]
         log.info(
             "serving",
             extra={
                 "grpc": f"{host}:{self.grpc_port}",
-                "backend": self.cfg.backend,
-                "zenoh_mode": self.cfg.zenoh_mode,
-                "zenoh_listen": self.cfg.zenoh_listen,
+                "backend": cfg.backend,
+                "zenoh_mode": cfg.zenoh_mode,
+                "zenoh_listen": cfg.zenoh_listen,
+                "state_dir": cfg.state_dir,
+                "fsync": cfg.fsync if cfg.state_dir else None,
+                "tls": creds is not None,
+                "mutual_tls": cfg.tls_client_ca is not None,
+                "auth": auth_on,
             },
         )
+
+    # -- durable state -----------------------------------------------------------------------
+    def _open_store(self):
+        """Executor thread: recover the state dir and open the log; the Recovery."""
+        assert self.store is not None
+        recovery = self.store.recover()
+        if self.store.policy != "never":
+            # what an earlier process wrote may still be in the page cache only (it died
+            # before its fsync): make it durable before acknowledging any of it as a duplicate
+            state = self.store.state_dir
+            try:
+                for sub in ("wal", "snapshots"):
+                    folder = os.path.join(state, sub)
+                    for name in os.listdir(folder):
+                        if name.endswith((".log", ".snap")):
+                            fd = os.open(os.path.join(folder, name), os.O_RDONLY)
+                            try:
+                                os.fsync(fd)
+                            finally:
+                                os.close(fd)
+            except OSError as exc:
+                self.store.close()
+                raise DurabilityError(
+                    exc.filename or state, f"fsync failed: {exc}", exc.errno
+                ) from exc
+        return recovery
+
+    async def _replay(self, recovery) -> None:
+        """Restore the recovered devices and apply their logged batches (not logged again)."""
+        core = self.core
+        waits = []
+        replayed = 0
+        for dev in recovery:
+            device = Device(dev.device_id, dev.config, self.cfg.history_steps, dev.auto_created)
+            device.created_ns = dev.created_ns
+            if dev.snapshot is not None:
+                restore_device(device, dev.snapshot)
+                device.snapshot_steps = device.filter.steps
+            core.devices[dev.device_id] = device
+            last = None
+            for raw in dev.batches:
+                try:
+                    vb = validate_batch(raw, "batch", self.cfg.max_detections)
+                    last = core.accept(vb, want_future=True, replay=True).future or last
+                    replayed += 1
+                except (ValidationError, ServiceError) as exc:  # logged valid: a writer bug
+                    log.warning(
+                        "recovered batch not replayed",
+                        extra={"device_id": dev.device_id, "seq": raw.seq, "error": str(exc)},
+                    )
+            if last is not None:
+                waits.append(last)
+        for fut in waits:
+            try:
+                await fut
+            except Exception:  # a step failure is logged by the step loop
+                pass
+        self.recovered = {
+            "devices": len(recovery.devices),
+            "snapshots": sum(d.snapshot is not None for d in recovery),
+            "replayed": replayed,
+            "problems": len(recovery.problems),
+        }
+        log.info("state recovered", extra={"state_dir": self.cfg.state_dir, **self.recovered})
+
+    def _on_storage_failure(self) -> None:
+        """Loop thread: the store failed; health NOT_SERVING (new work gets UNAVAILABLE)."""
+
+        async def not_serving() -> None:
+            for name in ("", SERVICE_NAME):
+                await self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+
+        assert self.loop is not None
+        self.loop.create_task(not_serving())
+
+    async def snapshot_now(self, every: bool = False) -> int:
+        """Snapshot the devices that changed since their last snapshot (``every``: all), then
+        compact the log; the number of snapshots written. Call on the loop while the step
+        worker runs (captures run on it, between steps)."""
+        core, store = self.core, self.store
+        if store is None or core.storage_error is not None:
+            return 0
+        loop = asyncio.get_running_loop()
+        changed = [d for d in core.devices.values() if every or d.filter.steps != d.snapshot_steps]
+        if changed:
+            snaps = await loop.run_in_executor(
+                core._executor, lambda: [(d, capture_device(d)) for d in changed]
+            )
+        else:
+            snaps = []
+        written = await loop.run_in_executor(None, self._write_snapshots, snaps)
+        return written
+
+    def _write_snapshots(self, snaps) -> int:
+        """Executor thread: write snapshots, then compact."""
+        assert self.store is not None
+        written = 0
+        for device, snap in snaps:
+            if self.store.write_snapshot(snap):
+                device.snapshot_steps = snap.filter.steps
+                written += 1
+        self.store.compact()
+        return written
+
+    async def _snapshot_loop(self) -> None:
+        while True:
+            await asyncio.sleep(self.cfg.snapshot_interval_s)
+            try:
+                written = await self.snapshot_now()
+                log.debug("snapshots written", extra={"devices": written})
+            except DurabilityError as exc:  # the log still holds everything: retry later
+                log.error(
+                    "snapshot or compaction failed",
+                    extra={"state_dir": self.cfg.state_dir, "error": str(exc)},
+                )
+            except Exception:
+                log.exception("snapshot task failed")
+
+    def _final_snapshot(self) -> None:
+        """After the step loop stopped: snapshot every device, compact, close the store."""
+        store = self.store
+        assert store is not None
+        try:
+            if self.core.storage_error is None:
+                snaps = [(d, capture_device(d)) for d in self.core.devices.values()]
+                written = self._write_snapshots(snaps)
+                log.info("final snapshot written", extra={"devices": written})
+            else:
+                log.warning("durable state failed: no final snapshot (the log is replayed)")
+        except DurabilityError as exc:
+            log.error(
+                "final snapshot failed (the log is replayed at start)", extra={"error": str(exc)}
+            )
+        finally:
+            store.close()
 
     def request_stop(self) -> None:
         """Thread-safe and idempotent: begin the graceful shutdown (a no-op once stopped)."""
@@ -122,7 +311,15 @@ class Service:
         self.core.accepting = False
         assert self.server is not None
         await self.server.stop(self.cfg.shutdown_grace_s)
+        if self._snapshot_task is not None:
+            self._snapshot_task.cancel()
+            try:
+                await self._snapshot_task
+            except asyncio.CancelledError:
+                pass
         await self.core.drain_and_stop()
+        if self.store is not None:
+            await asyncio.get_running_loop().run_in_executor(None, self._final_snapshot)
         if self.bridge is not None:
             self.bridge.close()
         s = self.core.stats
@@ -207,7 +404,17 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
 def serve_from_args(args: argparse.Namespace) -> int:
     cfg = service_config.from_args(args)
     setup_logging(cfg.log_level, cfg.log_json)
-    return asyncio.run(run(cfg))
+    try:
+        return asyncio.run(run(cfg))
+    except DurabilityError as exc:
+        print(
+            f"radarmap serve: error: --state-dir is unusable: {exc} (errno {exc.errno})",
+            file=sys.stderr,
+        )
+        return 1
+    except OSError as exc:  # a tokens or TLS file that cannot be read, an address in use
+        print(f"radarmap serve: error: {exc}", file=sys.stderr)
+        return 1
 
 
 def main(argv: Sequence[str] | None = None) -> int:

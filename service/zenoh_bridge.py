@@ -262,12 +262,14 @@ class ZenohBridge:
         self._wake_loop()
 
     def _decode(self, sample: Any) -> tuple:
-        """Decode and validate one sample: ("ok", ValidBatch) or ("drop", reason, detail)."""
+        """Decode and validate one sample: ("ok", ValidBatch, payload bytes) or
+        ("drop", reason, detail)."""
         key = str(sample.key_expr)
         parts = key.split("/")
         item: tuple
         try:
-            batch = parse_and_validate(sample.payload.to_bytes(), "batch", self.cfg.max_detections)
+            payload = sample.payload.to_bytes()
+            batch = parse_and_validate(payload, "batch", self.cfg.max_detections)
             if len(parts) != 5 or parts[3] != batch.device_id:
                 item = (
                     "drop",
@@ -275,7 +277,7 @@ class ZenohBridge:
                     f"key {key!r} != batch.device_id {batch.device_id!r}",
                 )
             else:
-                item = ("ok", batch)
+                item = ("ok", batch, payload)
         except DecodeError as exc:
             item = ("drop", "decode", f"{key}: {exc}")
         except ValidationError as exc:
@@ -293,7 +295,9 @@ class ZenohBridge:
             stats.zenoh_received += 1
             if item[0] == "ok":
                 try:
-                    accept(item[1])
+                    # with a state dir the payload is logged as it is (no re-serialization);
+                    # a sample has no reply to hold back until the record is durable
+                    accept(item[1], raw=item[2])
                     continue
                 except ServiceError as exc:
                     reason = type(exc).__name__
@@ -302,6 +306,7 @@ class ZenohBridge:
                         "Overloaded": "overload",
                         "Draining": "draining",
                         "DeviceNotFound": "unknown_device",
+                        "StorageUnavailable": "durability",
                     }.get(reason, reason)
                     item = ("drop", reason, f"{item[1].device_id}: {exc}")
             _, reason, detail = item

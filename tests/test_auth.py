@@ -312,3 +312,87 @@ def test_token_parsing_and_tokens_file_errors(tmp_path):
         Authorizer(["same"], {"a": "same"})
     with pytest.raises(ValueError, match="64 hex"):
         Authorizer(["sha256:abcd"])
+
+
+# -- the real server process (python -m radarmap.cli serve) and the SDK's options --------------
+
+
+def _serve(tmp_path: Path, name: str, *args: str):
+    import socket
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    log = open(tmp_path / f"{name}.log", "w")  # closed by _stop
+    cmd = [sys.executable, "-m", "radarmap.cli", "serve", "--zenoh-mode", "off",
+           "--grpc-address", f"127.0.0.1:{port}", "--backend", "numpy", *args]  # fmt: skip
+    return subprocess.Popen(cmd, stdout=log, stderr=log), f"127.0.0.1:{port}", log
+
+
+def _stop(proc, log) -> None:
+    proc.terminate()
+    try:
+        assert proc.wait(30) == 0
+    finally:
+        proc.kill()
+        log.close()
+
+
+def test_real_server_with_tokens_and_tls_through_the_sdk(tmp_path, certs, tokens_file):
+    from radarmap_client import RadarmapClient, RetryPolicy
+
+    proc, target, log = _serve(
+        tmp_path, "tls", "--tokens-file", str(tokens_file),
+        "--tls-cert", str(certs / "server.pem"), "--tls-key", str(certs / "server.key"),
+    )  # fmt: skip
+    ca = certs / "ca.pem"
+    one = RetryPolicy(attempts=1)
+    try:
+        with RadarmapClient(target, root_certificates=ca, token=DEV_A, retry=one) as a:
+            a.wait_ready(30)
+            assert a.push(make_batch("dev-a", 1, (1.0, 2.0), [(2.0, 0.5)]), wait_for_step=True)
+            assert a.get_map("dev-a").steps == 1
+            assert a.stream([make_batch("dev-a", 2, (1.0, 2.0), [(2.0, 0.5)])]).accepted == 1
+            other = make_batch("dev-b", 1, (1.0, 2.0), [(2.0, 0.5)])
+            assert code_of(lambda: a.push(other)) == Code.PERMISSION_DENIED
+            assert code_of(lambda: a.get_map("dev-b")) == Code.PERMISSION_DENIED
+            assert code_of(lambda: a.list_devices()) == Code.PERMISSION_DENIED
+        with RadarmapClient(target, root_certificates=ca.read_bytes(), retry=one) as anon:
+            assert code_of(lambda: anon.get_map("dev-a")) == Code.UNAUTHENTICATED
+            batch = make_batch("dev-a", 3, (1.0, 2.0), [(2.0, 0.5)])
+            assert code_of(lambda: anon.push(batch)) == Code.UNAUTHENTICATED
+        with RadarmapClient(target, root_certificates=ca, token="wrong", retry=one) as bad:
+            assert code_of(lambda: bad.stats()) == Code.UNAUTHENTICATED
+        with RadarmapClient(target, root_certificates=ca, token=OPERATOR, retry=one) as op:
+            assert [d.device_id for d in op.list_devices().devices] == ["dev-a"]
+            assert op.get_map("dev-a").last_seq == 2
+        with RadarmapClient(target, token=OPERATOR, retry=one) as plaintext:  # TLS is required
+            assert code_of(lambda: plaintext.stats(timeout_s=3)) == Code.UNAVAILABLE
+    finally:
+        _stop(proc, log)
+
+
+def test_real_server_with_mutual_tls_through_the_sdk(tmp_path, certs):
+    from radarmap_client import RadarmapClient, RetryPolicy
+
+    proc, target, log = _serve(
+        tmp_path, "mtls", "--tls-cert", str(certs / "server.pem"),
+        "--tls-key", str(certs / "server.key"), "--tls-client-ca", str(certs / "ca.pem"),
+    )  # fmt: skip
+    ca = certs / "ca.pem"
+    one = RetryPolicy(attempts=1)
+    try:
+        mine = {"private_key": certs / "client.key", "certificate_chain": certs / "client.pem"}
+        with RadarmapClient(target, root_certificates=ca, retry=one, **mine) as c:
+            c.wait_ready(30)
+            assert c.stats().backend == "numpy"
+        with RadarmapClient(target, root_certificates=ca, retry=one) as no_cert:
+            assert code_of(lambda: no_cert.stats(timeout_s=3)) == Code.UNAVAILABLE
+        rogue = {"private_key": certs / "rogue.key", "certificate_chain": certs / "rogue.pem"}
+        with RadarmapClient(target, root_certificates=ca, retry=one, **rogue) as r:
+            assert code_of(lambda: r.stats(timeout_s=3)) == Code.UNAVAILABLE
+    finally:
+        _stop(proc, log)
+    with pytest.raises(ValueError, match="private_key"):
+        RadarmapClient(target, private_key=b"x")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import random
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -36,12 +37,33 @@ class RetryPolicy:
             delay = min(delay * self.multiplier, self.max_backoff_s)
 
 
+PemSource = bytes | str | os.PathLike
+"""PEM data (bytes) or the path of a PEM file."""
+
+
+def _pem(source: PemSource | None) -> bytes | None:
+    if source is None or isinstance(source, bytes):
+        return source
+    with open(source, "rb") as fh:
+        return fh.read()
+
+
 class RadarmapClient:
     """Blocking client of the mapping service.
 
     Every call has a deadline (``timeout_s``, overridable per call) and is retried on
     UNAVAILABLE per ``retry``. Pushing is safe to retry: the service acknowledges a repeated
     seq as a duplicate and does not apply it twice. Use as a context manager, or call close().
+
+    Security (all optional; the default is an insecure channel, as the service's default):
+
+    * ``token``: sent as ``authorization: Bearer <token>`` metadata on every call (an
+      operator token, or a device token for that device's pushes and maps);
+    * ``tls=True`` or ``root_certificates``: a TLS channel trusting ``root_certificates``
+      (PEM bytes or a file path; default: the system roots); ``private_key`` and
+      ``certificate_chain`` (PEM bytes or paths) add a client certificate for mutual TLS;
+      ``tls_server_name`` overrides the name checked against the server certificate;
+    * ``channel``: a channel built by the caller (``token`` still applies).
     """
 
     def __init__(
@@ -52,11 +74,35 @@ class RadarmapClient:
         retry: RetryPolicy | None = None,
         channel: grpc.Channel | None = None,
         options: list[tuple[str, object]] | None = None,
+        token: str | None = None,
+        tls: bool = False,
+        root_certificates: PemSource | None = None,
+        private_key: PemSource | None = None,
+        certificate_chain: PemSource | None = None,
+        tls_server_name: str | None = None,
     ) -> None:
         self.target = target
         self.timeout_s = timeout_s
         self.retry = retry or RetryPolicy()
-        self._channel = channel or grpc.insecure_channel(target, options=options or [])
+        if (private_key is None) != (certificate_chain is None):
+            raise ValueError("private_key, certificate_chain: give both (mutual TLS) or neither")
+        secure = tls or root_certificates is not None or private_key is not None
+        if channel is not None and (secure or tls_server_name is not None):
+            raise ValueError("channel: pass either a channel or TLS options, not both")
+        opts = list(options or [])
+        if tls_server_name is not None:
+            opts.append(("grpc.ssl_target_name_override", tls_server_name))
+        if channel is None and secure:
+            creds = grpc.ssl_channel_credentials(
+                root_certificates=_pem(root_certificates),
+                private_key=_pem(private_key),
+                certificate_chain=_pem(certificate_chain),
+            )
+            channel = grpc.secure_channel(target, creds, options=opts)
+        self._channel = channel or grpc.insecure_channel(target, options=opts)
+        self._metadata: tuple[tuple[str, str], ...] | None = (
+            (("authorization", f"Bearer {token}"),) if token else None
+        )
         self.stub = pb_grpc.MappingServiceStub(self._channel)
 
     def __enter__(self) -> RadarmapClient:
@@ -74,7 +120,7 @@ class RadarmapClient:
         delays = self.retry.delays()
         while True:
             try:
-                return fn(request, timeout=timeout)
+                return fn(request, timeout=timeout, metadata=self._metadata)
             except grpc.RpcError as exc:
                 if exc.code() != grpc.StatusCode.UNAVAILABLE:
                     raise
@@ -137,9 +183,13 @@ class RadarmapClient:
 
         timeout = self.timeout_s if timeout_s is None else timeout_s
         if not isinstance(batches, (list, tuple)):
-            return self.stub.StreamBatches(messages(batches), timeout=timeout)
+            return self.stub.StreamBatches(
+                messages(batches), timeout=timeout, metadata=self._metadata
+            )
         return self._call(
-            lambda items, timeout: self.stub.StreamBatches(messages(items), timeout=timeout),
+            lambda items, timeout, metadata: self.stub.StreamBatches(
+                messages(items), timeout=timeout, metadata=metadata
+            ),
             batches,
             timeout_s,
         )
@@ -167,7 +217,9 @@ class RadarmapClient:
         ``timeout_s`` is the deadline of the whole watch (default: none).
         """
         call = self.stub.WatchMap(
-            pb.WatchMapRequest(device_id=device_id, view=view), timeout=timeout_s
+            pb.WatchMapRequest(device_id=device_id, view=view),
+            timeout=timeout_s,
+            metadata=self._metadata,
         )
         try:
             for response in call:
