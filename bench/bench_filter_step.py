@@ -117,6 +117,23 @@ def bench_case(B: int, J: int, M: int, devices: list[str], repeats: int, numpy_m
     return row
 
 
+def stage_profile(B: int, J: int, M: int, device: str, repeats: int) -> dict[str, float]:
+    """Mean seconds per stage of DeviceMixtureBatch.step (synchronised after each stage)."""
+    states, ue, dets = synthetic.dense_batch(B, J, M, seed=B + 7 * J + 13 * M)
+    det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
+    batch0 = kb.DeviceMixtureBatch.from_states(states, device=device)
+    args = (
+        wp.array(ue, dtype=wp.vec2d, device=device),
+        wp.array(det_off, dtype=wp.int32, device=device),
+        wp.array(np.concatenate(dets), dtype=wp.vec2d, device=device),
+    )
+    batch0.copy().step(*args)  # warm-up
+    times: dict[str, float] = {}
+    for _ in range(repeats):
+        batch0.copy().step(*args, stage_times=times)
+    return {name: t / repeats for name, t in times.items()}
+
+
 def host_overhead(device: str, repeats: int) -> float:
     """Step time of one UE with one component and one detection: launch and sync overhead."""
     states, ue, dets = synthetic.dense_batch(1, 1, 1, seed=3)
@@ -152,6 +169,7 @@ def main() -> None:
         print(json.dumps(row), flush=True)
     warp_devices = ([] if args.skip_cpu else ["cpu"]) + extra
     overhead = {d: host_overhead(d, 20) for d in warp_devices}
+    stages = {d: stage_profile(10_000, 50, 30, d, 3) for d in extra}
 
     args.out.mkdir(parents=True, exist_ok=True)
     result = {
@@ -159,6 +177,7 @@ def main() -> None:
         "devices": {d: str(wp.get_device(d).name) for d in warp_devices},
         "rows": rows,
         "host_overhead_s": overhead,
+        "stage_s_B10000": stages,
     }
     (args.out / "bench_filter_step.json").write_text(json.dumps(result, indent=2))
 
@@ -187,6 +206,11 @@ def main() -> None:
                     f" floor {r['h100_floor_s'] * 1e6:8.1f} us, measured {r['step_s'] * 1e6:9.1f}"
                     f" us ({r['step_s'] / r['h100_floor_s']:6.1f}x floor)"
                 )
+    for d, per_stage in stages.items():
+        total = sum(per_stage.values())
+        print(f"\n{d}: stages of one B=10000, J=50, M=30 step (synchronised, {total * 1e3:.2f} ms)")
+        for name, t in per_stage.items():
+            print(f"  {name:>14}: {t * 1e3:8.3f} ms ({t / total:5.1%})")
     print("\nhost overhead (B=1, J=1, M=1 device step):",
           ", ".join(f"{d}: {t * 1e6:.0f} us" for d, t in overhead.items()))  # fmt: skip
     print(f"numpy rows for B > {args.numpy_max} time {args.numpy_max} UEs and scale linearly")

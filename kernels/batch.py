@@ -11,6 +11,7 @@ Per step the host launches 13 kernels and 3 prefix sums and reads back 3 integer
 of pairs, of update candidates and of new components), which size the next allocations.
 """
 
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -492,12 +493,25 @@ class DeviceMixtureBatch:
         ue_xy: np.ndarray | wp.array,
         detection_offsets: np.ndarray | wp.array,
         detections: np.ndarray | wp.array,
+        stage_times: dict[str, float] | None = None,
     ) -> DeviceStepOutput:
         """Advance every UE by one step: UE b at ue_xy[b] with detections
         ``detections[detection_offsets[b]:detection_offsets[b+1]]`` ([range_m, azimuth_rad]).
         Host arrays are uploaded; device arrays (vec2d, int32) are used as they are.
+
+        With ``stage_times``, the device is synchronised after each stage and the stage's wall
+        time is added under its name (for profiling; it serialises the launches).
         """
         d, c = self.device, self.config
+        clock = [time.perf_counter()]
+
+        def stage(name: str) -> None:
+            if stage_times is not None:
+                wp.synchronize_device(d)
+                now = time.perf_counter()
+                stage_times[name] = stage_times.get(name, 0.0) + now - clock[0]
+                clock[0] = now
+
         ue = ue_xy if isinstance(ue_xy, wp.array) else _up(ue_xy, wp.vec2d, d)
         det_off = (
             detection_offsets
@@ -507,19 +521,26 @@ class DeviceMixtureBatch:
         z = detections if isinstance(detections, wp.array) else _up(detections, wp.vec2d, d)
         if ue.shape[0] != self.num_ues or det_off.shape[0] != self.num_ues + 1:
             raise ValueError("ue_xy and detection_offsets must have one entry per UE")
+        stage("upload")
         mix = self.mixtures
         terms = predict_terms(mix, self.ue_prev, self.has_prev, ue, c)
+        stage("predict_terms")
         pairs = pair_likelihoods(mix.offsets, terms, det_off, z, c)
+        stage("pairs")
         cand, gated = update(mix, terms, pairs, det_off, z.shape[0], c)
+        stage("update")
         B = self.num_ues
         slot = _empty(B + 1, wp.int32, d)
         _launch(K.slot_kernel, B + 1, [det_off, int(c.max_components), slot], d)
         padded = Mixtures.allocate(_last(slot), slot)
+        stage("allocate")
         post_count = reduce(cand, padded, slot, c)
+        stage("reduce")
         total, n_birth = births(
             det_off, z, gated, ue, self.next_birth_id, padded, slot, post_count, c
         )
         _launch(K.advance_ue_kernel, B, [ue, self.ue_prev, self.has_prev, self.steps], d)
+        stage("births")
         new_off = _offsets(total)
         new = Mixtures.allocate(_last(new_off), new_off)
         _launch(
@@ -542,6 +563,7 @@ class DeviceMixtureBatch:
             d,
         )
         self.mixtures = new
+        stage("compact")
         return DeviceStepOutput(post_count, n_birth, gated)
 
 
