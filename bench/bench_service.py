@@ -13,6 +13,9 @@ zenoh: every UE publishes one batch per 1/rate s (reliable, CongestionControl.BL
 UE publish time (batch timestamp) -> the device's map snapshot updated (both on this host's
 clock). Reports batches published/accepted/applied (lost = published - applied), p50/p99/max
 latency, and stepper calls. grpc-*: batches/s accepted over gRPC.
+
+Soak and overload runs (Zenoh and gRPC UEs together, durable state, RSS over time):
+bench/bench_soak.py, which reuses this file's Zenoh generator.
 """
 
 from __future__ import annotations
