@@ -98,6 +98,8 @@ def _check_detections(z: np.ndarray, path: str) -> None:
         i, j = np.argwhere(~finite)[0]
         name = "range_m" if j == 0 else "azimuth_rad"
         raise ValidationError(f"{path}.detections[{i}].{name}", "must be a finite number")
+    if ok.all():  # finite values whose sum overflowed: valid
+        return
     i = int(np.flatnonzero(~ok)[0])
     raise ValidationError(f"{path}.detections[{i}].range_m", "must be > 0")
 

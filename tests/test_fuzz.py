@@ -41,6 +41,9 @@ FUZZ = settings(
     max_examples=EXAMPLES,
     deadline=None,
     database=None,
+    # CI explores a fixed sequence of cases (a pass there is reproducible); elsewhere each
+    # run draws new ones, so local runs keep searching
+    derandomize=os.environ.get("CI") == "true",
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
 MAX_DETECTIONS = 8
@@ -446,3 +449,11 @@ def test_random_api_sequences(live, sequence):
     assert stats.backend and stats.devices >= 1  # still up and answering
     for name in model.devices:  # keep the device table small between examples
         stub.DeleteDevice(pb.DeleteDeviceRequest(device_id=name), timeout=10)
+
+
+def test_huge_finite_detections_whose_sum_overflows_are_valid():
+    """Found by the fuzzer: finite values whose sum overflows to inf took the slow path and
+    crashed instead of passing."""
+    batch = make_batch("d0", 1, (0.0, 0.0), [(7.976931348623158e307, 0.0), (1.0, 1e308)])
+    valid = validate_batch(batch, "batch", 1024)
+    assert valid.detections.shape == (2, 2)
