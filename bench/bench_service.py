@@ -137,18 +137,11 @@ def _zenoh_load(endpoint, devices, rate, detections, duration, burst, queue) -> 
 
     from radarmap.scenario import load_scenario
     from radarmap.service.uesim import make_fleet, pingpong_index
-    from radarmap_client.publisher import zenoh_config
+    from radarmap_client.publisher import declare_detections_publisher, zenoh_config
 
     fleet = make_fleet(load_scenario("corridor"), devices, detections=detections)
     session = zenoh.open(zenoh_config("peer", connect=[endpoint]))
-    pubs = [
-        session.declare_publisher(
-            f"radarmap/v1/ue/{ue.device_id}/detections",
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-        )
-        for ue in fleet
-    ]
+    pubs = [declare_detections_publisher(session, ue.device_id) for ue in fleet]
     prefixes = [_header_prefix(ue.device_id) for ue in fleet]
     n_scans = [len(ue.bodies) for ue in fleet]
     time.sleep(1.0)  # let the routes to the service settle

@@ -502,7 +502,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     mp = subparsers.add_parser(
         "map",
         help="EK-PHD mapping of a detections file",
-        description="Run the EK-PHD filter (the paper's parameters) over detections.jsonl, "
+        description="Run the EK-PHD filter (--preset) over detections.jsonl, "
         "post-process the landmark tracks and write the map as JSON.",
     )
     mp.add_argument("detections", help="detections.jsonl from `radarmap sense`")

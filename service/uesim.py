@@ -140,18 +140,11 @@ def publish_fleet(
     """
     import zenoh
 
-    from radarmap_client.publisher import zenoh_config
+    from radarmap_client.publisher import declare_detections_publisher, zenoh_config
 
     session = zenoh.open(zenoh_config(mode, connect=connect))
     try:
-        pubs = [
-            session.declare_publisher(
-                f"radarmap/v1/ue/{ue.device_id}/detections",
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
-            for ue in fleet
-        ]
+        pubs = [declare_detections_publisher(session, ue.device_id) for ue in fleet]
         time.sleep(0.5)  # let the session's routes to the service settle
         period = 1.0 / rate_hz
         t0 = time.perf_counter()

@@ -31,12 +31,12 @@ from google.protobuf.message import DecodeError
 from radarmap.service.config import ServiceConfig
 from radarmap.service.core import Device, MappingCore, MapSnapshot, ServiceError, snapshot_proto
 from radarmap.service.validation import ValidationError, parse_and_validate
+from radarmap_client.batches import DETECTIONS_KEY_PATTERN, map_key
 from radarmap_client.v1 import types_pb2
 
 log = logging.getLogger("radarmap.service.zenoh")
 
-DETECTIONS_KEY = "radarmap/v1/ue/*/detections"
-MAP_KEY = "radarmap/v1/ue/*/map"
+MAP_KEY = map_key("*")
 RX_CAPACITY = 16384
 """Samples Zenoh may queue for the rx thread before it back-pressures the publishers."""
 RX_BULK = 512
@@ -175,7 +175,7 @@ class ZenohBridge:
         # a FIFO channel drained by our own thread in bulk: one GIL acquisition and one
         # loop wake-up per bulk instead of per sample (full channel: Zenoh back-pressure)
         self._subscriber = self.session.declare_subscriber(
-            DETECTIONS_KEY, zenoh.handlers.FifoChannel(RX_CAPACITY)
+            DETECTIONS_KEY_PATTERN, zenoh.handlers.FifoChannel(RX_CAPACITY)
         )
         self._rx_thread = threading.Thread(
             target=self._rx_main, args=(self._subscriber.handler,), name="radarmap-zenoh-rx"
@@ -342,7 +342,7 @@ class ZenohBridge:
         # zenoh's rx path costs ~10x more per incoming sample (measured: the rx thread went
         # from ~8 % to ~85 % of a core at 10 000 detection samples/s)
         self.session.put(
-            f"radarmap/v1/ue/{device.device_id}/map",
+            map_key(device.device_id),
             snapshot_proto(device.device_id, snap).SerializeToString(),
             congestion_control=self._map_congestion,
         )
@@ -366,7 +366,7 @@ class ZenohBridge:
                 devices = [device]
             for device in devices:
                 query.reply(
-                    f"radarmap/v1/ue/{device.device_id}/map",
+                    map_key(device.device_id),
                     device.map_proto(view).SerializeToString(),
                 )
         except Exception:

@@ -29,6 +29,19 @@ def zenoh_config(
     return config
 
 
+def declare_detections_publisher(session: Any, device_id: str) -> Any:
+    """A reliable publisher on the device's detections key, with CongestionControl.BLOCK:
+    under congestion ``put`` waits instead of dropping (Zenoh's default DROP loses samples in
+    bursts)."""
+    import zenoh
+
+    return session.declare_publisher(
+        detections_key(device_id),
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+
+
 class UePublisher:
     """Publishes one device's DetectionBatch messages on ``radarmap/v1/ue/{id}/detections``.
 
@@ -60,11 +73,7 @@ class UePublisher:
         self.session = (
             session if session is not None else zenoh.open(zenoh_config(mode, connect=endpoints))
         )
-        self._publisher = self.session.declare_publisher(
-            self.key,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-        )
+        self._publisher = declare_detections_publisher(self.session, device_id)
 
     def __enter__(self) -> UePublisher:
         return self
