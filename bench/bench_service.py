@@ -192,6 +192,7 @@ def bench_zenoh(args) -> dict:
         log_level="WARNING",
         zenoh_publish_maps=not args.no_maps,
         zenoh_map_interval_ms=args.map_interval_ms,
+        batch_linger_ms=args.linger_ms,
     )
     with ServiceThread(cfg, _factory(args.backend)) as svc:
         core = svc.core
@@ -366,6 +367,12 @@ def main() -> int:
     )
     p.add_argument(
         "--burst", action="store_true", help="all UEs publish at once each period (not spread)"
+    )
+    p.add_argument(
+        "--linger-ms",
+        type=float,
+        default=ServiceConfig.batch_linger_ms,
+        help="the service's batch_linger_ms",
     )
     p.add_argument("--concurrency", type=int, default=64)
     p.add_argument("--per-message", type=int, default=64)

@@ -15,6 +15,7 @@ only the steps seen so far, as a live map would.
 """
 
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,35 +59,59 @@ class LandmarkEstimates:
         }
 
 
+def _empty_estimates(step: int, ue_xy: np.ndarray) -> LandmarkEstimates:
+    return LandmarkEstimates(
+        step,
+        np.asarray(ue_xy, dtype=np.float64),
+        np.zeros(0, dtype=np.int64),
+        np.zeros(0, dtype=np.int8),
+        np.zeros((0, 2)),
+        np.zeros((0, 2, 2)),
+        np.zeros(0),
+    )
+
+
 def extract_landmarks(
     step: int, ue_xy: np.ndarray, posterior: GaussianMixture
 ) -> LandmarkEstimates:
     """Group the posterior by (birth id, type): summed weight, heaviest component's moments."""
-    if len(posterior) == 0:
-        return LandmarkEstimates(
-            step,
-            np.asarray(ue_xy, dtype=np.float64),
-            np.zeros(0, dtype=np.int64),
-            np.zeros(0, dtype=np.int8),
-            np.zeros((0, 2)),
-            np.zeros((0, 2, 2)),
-            np.zeros(0),
-        )
-    key = posterior.birth_ids * 2 + posterior.types
-    order = np.lexsort((-posterior.weights, key))
-    sorted_key = key[order]
-    first = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
+    return extract_landmarks_many([step], np.reshape(ue_xy, (1, 2)), [posterior])[0]
+
+
+def extract_landmarks_many(
+    steps: Sequence[int], ue_xy: np.ndarray, posteriors: Sequence[GaussianMixture]
+) -> list[LandmarkEstimates]:
+    """:func:`extract_landmarks` of many UEs (``ue_xy`` ``(B, 2)``) in one sort over all."""
+    counts = np.fromiter((len(p) for p in posteriors), np.int64, len(posteriors))
+    ue_xy = np.asarray(ue_xy, dtype=np.float64).reshape(-1, 2)
+    if counts.sum() == 0:
+        return [_empty_estimates(k, u) for k, u in zip(steps, ue_xy, strict=True)]
+    owner = np.repeat(np.arange(len(posteriors)), counts)
+    weights = np.concatenate([p.weights for p in posteriors])
+    birth_ids = np.concatenate([p.birth_ids for p in posteriors])
+    types = np.concatenate([p.types for p in posteriors])
+    key = birth_ids * 2 + types
+    order = np.lexsort((-weights, key, owner))
+    sorted_key, sorted_owner = key[order], owner[order]
+    new_group = np.r_[True, (sorted_key[1:] != sorted_key[:-1]) | (np.diff(sorted_owner) != 0)]
+    first = np.flatnonzero(new_group)
     heads = order[first]
-    group_weight = np.add.reduceat(posterior.weights[order], first)
-    return LandmarkEstimates(
-        step=step,
-        ue_xy=np.asarray(ue_xy, dtype=np.float64),
-        birth_ids=posterior.birth_ids[heads],
-        types=posterior.types[heads],
-        xy=posterior.means[heads],
-        covs=posterior.covs[heads],
-        weights=group_weight,
-    )
+    group_weight = np.add.reduceat(weights[order], first)
+    means = np.concatenate([p.means for p in posteriors])[heads]
+    covs = np.concatenate([p.covs for p in posteriors])[heads]
+    bounds = np.searchsorted(owner[heads], np.arange(len(posteriors) + 1))
+    return [
+        LandmarkEstimates(
+            step=k,
+            ue_xy=ue_xy[b].copy(),
+            birth_ids=birth_ids[heads[lo:hi]],
+            types=types[heads[lo:hi]],
+            xy=means[lo:hi].copy(),  # copies: a view would pin the whole batch's arrays
+            covs=covs[lo:hi].copy(),
+            weights=group_weight[lo:hi].copy(),
+        )
+        for b, (k, lo, hi) in enumerate(zip(steps, bounds[:-1], bounds[1:], strict=True))
+    ]
 
 
 @dataclass
@@ -274,6 +299,17 @@ def postprocess(history: list[LandmarkEstimates], config: PhdConfig | None = Non
     return MapEstimate([lm for lm in landmarks if len(lm.steps) > 0])
 
 
+def _chosen_types(
+    type_weight: np.ndarray, aspect_spread_rad: np.ndarray, config: PhdConfig
+) -> np.ndarray:
+    """:func:`choose_type` for many births at once (``type_weight`` ``(L, 2)``)."""
+    scatterer = type_weight[:, LandmarkType.SCATTERER]
+    reflector = type_weight[:, LandmarkType.REFLECTOR]
+    seen_around = aspect_spread_rad >= np.deg2rad(config.scatterer_min_aspect_deg)
+    is_scatterer = (scatterer > config.scatterer_weight_ratio * reflector) & seen_around
+    return np.where(is_scatterer, int(LandmarkType.SCATTERER), int(LandmarkType.REFLECTOR))
+
+
 class OnlineMap:
     """The causal counterpart of :func:`postprocess`: the map as known at each step.
 
@@ -305,62 +341,87 @@ class OnlineMap:
 
     def update_rows(self, est: LandmarkEstimates) -> np.ndarray:
         """Add one step; return the rows of ``est`` that the map shows (one per landmark)."""
-        births, first, inverse = np.unique(est.birth_ids, return_index=True, return_inverse=True)
-        self._keep_births(births)
-        mass = np.bincount(inverse, weights=est.weights, minlength=len(births))
-        present = mass >= self.config.extraction_threshold
-        self._samples[present] += 1
-        row_present = present[inverse]
-        np.add.at(
-            self._type_weight,
-            (inverse[row_present], est.types[row_present].astype(np.intp)),
-            est.weights[row_present],
-        )
-        sight = est.xy[first[present]] - est.ue_xy
-        bearing = np.arctan2(sight[:, 1], sight[:, 0])
-        reference = self._reference[present]
-        reference = np.where(np.isnan(reference), bearing, reference)
-        relative = wrap_angle(bearing - reference)
-        self._reference[present] = reference
-        self._low[present] = np.minimum(self._low[present], relative)
-        self._high[present] = np.maximum(self._high[present], relative)
+        return OnlineMap.update_many([self], [est])[0]
 
-        best = self._chosen_types()
-        wanted = births * len(LandmarkType) + best
-        keys = est.birth_ids * len(LandmarkType) + est.types
-        order = np.argsort(keys, kind="stable")
-        pos = np.minimum(np.searchsorted(keys[order], wanted), len(keys) - 1)
-        has_row = keys[order][pos] == wanted
-        shown = present & (self._samples >= self.config.min_track_samples) & has_row
-        return order[pos[shown]]
+    @staticmethod
+    def update_many(
+        maps: Sequence["OnlineMap"], ests: Sequence[LandmarkEstimates]
+    ) -> list[np.ndarray]:
+        """:meth:`update_rows` of many maps (one step each) in one pass, with the extraction
+        rules of ``maps[0].config`` for all of them (the caller groups maps by config).
 
-    def _chosen_types(self) -> np.ndarray:
-        """:func:`choose_type` for every live birth at once."""
-        scatterer = self._type_weight[:, LandmarkType.SCATTERER]
-        reflector = self._type_weight[:, LandmarkType.REFLECTOR]
-        seen_around = self._high - self._low >= np.deg2rad(self.config.scatterer_min_aspect_deg)
-        is_scatterer = (scatterer > self.config.scatterer_weight_ratio * reflector) & seen_around
-        return np.where(is_scatterer, int(LandmarkType.SCATTERER), int(LandmarkType.REFLECTOR))
-
-    def _keep_births(self, births: np.ndarray) -> None:
-        """Make the live set ``births`` (sorted): keep their counters, start new ones at zero."""
-        if np.array_equal(births, self._births):
-            return
-        if len(self._births):
-            pos = np.minimum(np.searchsorted(self._births, births), len(self._births) - 1)
-            known = self._births[pos] == births
-        else:
-            pos, known = np.zeros(len(births), dtype=np.intp), np.zeros(len(births), dtype=bool)
+        The counters of all maps are concatenated and keyed by (map, birth id), updated with
+        array operations over every birth of every map at once, and split back into the maps.
+        """
+        config = maps[0].config
+        n_maps = len(maps)
+        row_counts = np.fromiter((len(e.birth_ids) for e in ests), np.int64, n_maps)
+        live_counts = np.fromiter((len(m._births) for m in maps), np.int64, n_maps)
+        row_owner = np.repeat(np.arange(n_maps), row_counts)
+        birth_ids = np.concatenate([e.birth_ids for e in ests] + [np.zeros(0, np.int64)])
+        live = np.concatenate([m._births for m in maps] + [np.zeros(0, np.int64)])
+        span = int(max(birth_ids.max(initial=0), live.max(initial=0))) + 1
+        if span * n_maps * len(LandmarkType) >= 2**62:
+            raise ValueError("update_many: birth ids too large for one key space")
+        # (map, birth id) as one sortable key; live keys are sorted (maps in order, ids sorted)
+        row_key = row_owner * span + birth_ids
+        live_key = np.repeat(np.arange(n_maps), live_counts) * span + live
+        births, first, inverse = np.unique(row_key, return_index=True, return_inverse=True)
         samples = np.zeros(len(births), dtype=np.int64)
         type_weight = np.zeros((len(births), len(LandmarkType)))
-        reference = np.full(len(births), np.nan)
+        reference = np.full(len(births), np.nan)  # first bearing, NaN before the first sample
         low, high = np.zeros(len(births)), np.zeros(len(births))
-        samples[known] = self._samples[pos[known]]
-        type_weight[known] = self._type_weight[pos[known]]
-        reference[known] = self._reference[pos[known]]
-        low[known], high[known] = self._low[pos[known]], self._high[pos[known]]
-        self._births, self._samples, self._type_weight = births, samples, type_weight
-        self._reference, self._low, self._high = reference, low, high
+        if len(live):
+            pos = np.minimum(np.searchsorted(live_key, births), len(live) - 1)
+            known = live_key[pos] == births
+            src = pos[known]
+            samples[known] = np.concatenate([m._samples for m in maps])[src]
+            type_weight[known] = np.concatenate([m._type_weight for m in maps])[src]
+            reference[known] = np.concatenate([m._reference for m in maps])[src]
+            low[known] = np.concatenate([m._low for m in maps])[src]
+            high[known] = np.concatenate([m._high for m in maps])[src]
+
+        weights = np.concatenate([e.weights for e in ests] + [np.zeros(0)])
+        types = np.concatenate([e.types for e in ests] + [np.zeros(0, np.int8)]).astype(np.intp)
+        xy = np.concatenate([e.xy.reshape(-1, 2) for e in ests] + [np.zeros((0, 2))])
+        ue_xy = np.stack([np.asarray(e.ue_xy, dtype=np.float64).reshape(2) for e in ests])
+        mass = np.bincount(inverse, weights=weights, minlength=len(births))
+        present = mass >= config.extraction_threshold
+        samples[present] += 1
+        row_present = present[inverse]
+        np.add.at(type_weight, (inverse[row_present], types[row_present]), weights[row_present])
+        seen_at = first[present]
+        sight = xy[seen_at] - ue_xy[row_owner[seen_at]]
+        bearing = np.arctan2(sight[:, 1], sight[:, 0])
+        ref = np.where(np.isnan(reference[present]), bearing, reference[present])
+        relative = wrap_angle(bearing - ref)
+        reference[present] = ref
+        low[present] = np.minimum(low[present], relative)
+        high[present] = np.maximum(high[present], relative)
+
+        best = _chosen_types(type_weight, high - low, config)
+        wanted = births * len(LandmarkType) + best
+        keys = row_key * len(LandmarkType) + types
+        order = np.argsort(keys, kind="stable")
+        shown = present & (samples >= config.min_track_samples)
+        if len(keys):
+            pos = np.minimum(np.searchsorted(keys[order], wanted), len(keys) - 1)
+            shown &= keys[order][pos] == wanted
+            rows = order[pos[shown]]
+        else:
+            rows = np.zeros(0, dtype=np.intp)
+        row_bounds = np.r_[0, np.cumsum(row_counts)]
+        shown_owner = row_owner[rows]
+        birth_bounds = np.searchsorted(births // span, np.arange(n_maps + 1))
+        out = []
+        for i, m in enumerate(maps):
+            lo, hi = birth_bounds[i], birth_bounds[i + 1]
+            m._births = births[lo:hi] - i * span
+            m._samples, m._type_weight = samples[lo:hi].copy(), type_weight[lo:hi].copy()
+            m._reference, m._low = reference[lo:hi].copy(), low[lo:hi].copy()
+            m._high = high[lo:hi].copy()
+            out.append(rows[shown_owner == i] - row_bounds[i])
+        return out
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The counters as plain arrays (for snapshots), keyed by :attr:`_FIELDS`."""

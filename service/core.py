@@ -29,7 +29,7 @@ import numpy as np
 from radarmap.filter import FilterState, NumpyBatchStepper, PhdConfig
 from radarmap.filter.config import preset_config
 from radarmap.landmark import LandmarkType
-from radarmap.mapping import LandmarkEstimates, OnlineMap, extract_landmarks, postprocess
+from radarmap.mapping import LandmarkEstimates, OnlineMap, extract_landmarks_many, postprocess
 from radarmap.service.config import ServiceConfig
 from radarmap.service.validation import ValidBatch, config_key, phd_config_to_proto
 from radarmap_client.v1 import types_pb2
@@ -38,6 +38,9 @@ log = logging.getLogger("radarmap.service.core")
 
 RECENT_SEQS = 1024
 """How many recently accepted seqs per device are remembered to acknowledge duplicates."""
+
+
+MIN_CHUNK_DEVICES = 32  # smaller groups step in one call: splitting costs more than it saves
 
 
 class ServiceError(Exception):
@@ -124,21 +127,22 @@ class Device:
         self._full_cache: tuple[int, types_pb2.DeviceMap] | None = None
 
     # -- worker thread -------------------------------------------------------------------
-    def record(self, result, batch: ValidBatch, now_ns: int) -> None:
-        """Fold one step's result into the history, the online map and the snapshot."""
-        est = extract_landmarks(result.step, result.ue_xy, result.posterior)
-        idx = self.online.update_rows(est)
+    def record(
+        self, est: LandmarkEstimates, shown: np.ndarray, batch: ValidBatch, now_ns: int
+    ) -> None:
+        """Fold one step's landmarks (``shown``: the rows the online map shows) into the
+        history and the snapshot."""
         snap = MapSnapshot(
             steps=self.filter.steps,
             last_seq=batch.seq,
             last_batch_ns=batch.timestamp_ns,
             updated_ns=now_ns,
-            ue_xy=np.asarray(result.ue_xy, dtype=np.float64),
-            types=est.types[idx].astype(np.int8),
-            xy=est.xy[idx].reshape(-1, 2),
-            covs=est.covs[idx].reshape(-1, 2, 2),
-            weights=est.weights[idx],
-            birth_ids=est.birth_ids[idx],
+            ue_xy=est.ue_xy,
+            types=est.types[shown].astype(np.int8),
+            xy=est.xy[shown].reshape(-1, 2),
+            covs=est.covs[shown].reshape(-1, 2, 2),
+            weights=est.weights[shown],
+            birth_ids=est.birth_ids[shown],
         )
         with self.lock:
             self.history.append(est)
@@ -197,6 +201,24 @@ class Device:
         )
         out.create_time.FromNanoseconds(self.created_ns)
         return out
+
+
+def record_steps(
+    items: list[tuple[Device, ValidBatch]], results: list, now_ns: int
+) -> list[tuple[Device, MapSnapshot]]:
+    """Fold one stepper call's results (one per device, same config) into the devices'
+    histories, online maps and snapshots; landmarks of all devices are extracted at once."""
+    ests = extract_landmarks_many(
+        [r.step for r in results],
+        np.stack([r.ue_xy for r in results]),
+        [r.posterior for r in results],
+    )
+    shown = OnlineMap.update_many([d.online for d, _ in items], ests)
+    updated = []
+    for (device, batch), est, rows in zip(items, ests, shown, strict=True):
+        device.record(est, rows, batch, now_ns)
+        updated.append((device, device.snapshot))
+    return updated
 
 
 class LatencyHistogram:
@@ -338,6 +360,11 @@ class MappingCore:
         self._task: asyncio.Task | None = None
         self._closing = False
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="radarmap-step")
+        self._step_threads = config.resolved_step_threads
+        # chunks 1.. of a step; chunk 0 runs on the step worker itself
+        self._chunk_pool = ThreadPoolExecutor(
+            max(1, self._step_threads - 1), thread_name_prefix="radarmap-chunk"
+        )
         # durable state (radarmap.service.durability.StateStore), None: in-memory only
         self.store = None
         self.storage_error: str | None = None  # set once the store failed: refuse new work
@@ -359,6 +386,7 @@ class MappingCore:
         if self._task is not None:
             await self._task
         self._executor.shutdown(wait=True)
+        self._chunk_pool.shutdown(wait=True)
 
     @property
     def pending_total(self) -> int:
@@ -593,35 +621,45 @@ class MappingCore:
             work.append((device, batch, fut))
         return work
 
-    def _stepper(self, device: Device) -> object:
-        stepper = self._steppers.get(device.key)
+    def _stepper(self, key: tuple, chunk: int, config: PhdConfig) -> object:
+        """The stepper of config ``key`` for parallel chunk ``chunk`` (one user at a time)."""
+        stepper = self._steppers.get((key, chunk))
         if stepper is None:
-            stepper = self._steppers[device.key] = self.stepper_factory(device.config)
+            stepper = self._steppers[(key, chunk)] = self.stepper_factory(config)
         return stepper
 
     def _apply(self, work: list[tuple[Device, ValidBatch, asyncio.Future | None]]) -> int:
-        """Worker thread: one stepper.step per config group; record; publish maps."""
+        """Step worker: step each config group (in parallel chunks); record; publish maps.
+
+        A group of at least ``2 * MIN_CHUNK_DEVICES`` devices is split into up to
+        ``step_threads`` chunks stepped concurrently (numpy releases the GIL inside its array
+        operations); the chunks are independent, since each device is in exactly one.
+        """
         groups: dict[tuple, list[tuple[Device, ValidBatch]]] = {}
         for device, batch, _ in work:
             groups.setdefault(device.key, []).append((device, batch))
         t0 = time.perf_counter()
-        updated: list[tuple[Device, MapSnapshot]] = []
+        chunks: list[tuple[list[tuple[Device, ValidBatch]], int]] = []
         for items in groups.values():
-            stepper = self._stepper(items[0][0])
-            states = [d.filter for d, _ in items]
-            ue = np.stack([b.ue_xy for _, b in items])
-            results = stepper.step(states, ue, [b.detections for _, b in items])
-            self.stats.stepper_calls += 1
-            now = time.time_ns()
-            for (device, batch), result in zip(items, results, strict=True):
-                device.record(result, batch, now)
-                updated.append((device, device.snapshot))
-            # "map updated": this step finished and every device's snapshot (GetMap, WatchMap,
-            # queries) reflects its batch; one clock reading after the group, conservatively
-            stamps = np.fromiter((b.timestamp_ns for _, b in items), np.int64, len(items))
-            done = time.time_ns()
-            self.stats.latency.add(done - stamps[stamps > 0])
+            n = max(1, min(self._step_threads, len(items) // MIN_CHUNK_DEVICES))
+            size = -(-len(items) // n)
+            chunks += [(items[i * size : (i + 1) * size], i) for i in range(n)]
+        futures = [self._chunk_pool.submit(self._step_chunk, *c) for c in chunks[1:]]
+        outcomes = [self._step_chunk(*chunks[0])] if chunks else []
+        errors = []
+        for fut in futures:  # wait for every chunk before returning, even after a failure
+            try:
+                outcomes.append(fut.result())
+            except Exception as exc:
+                errors.append(exc)
+        updated: list[tuple[Device, MapSnapshot]] = []
+        for chunk_updated, latencies in outcomes:
+            updated += chunk_updated
+            self.stats.latency.add(latencies)
+        self.stats.stepper_calls += len(outcomes)
         self.stats.applied += len(updated)
+        if errors:
+            raise errors[0]
         published = 0
         if self.on_maps is not None:
             try:
@@ -630,6 +668,24 @@ class MappingCore:
                 log.exception("map publication failed")
         self.stats.step_seconds += time.perf_counter() - t0
         return published
+
+    def _step_chunk(
+        self, items: list[tuple[Device, ValidBatch]], chunk: int
+    ) -> tuple[list[tuple[Device, MapSnapshot]], np.ndarray]:
+        """One stepper call for ``items`` (one config); record every device's step.
+
+        Returns the updated snapshots and the latencies (batch timestamp -> map updated, ns).
+        """
+        config = items[0][0].config
+        stepper = self._stepper(items[0][0].key, chunk, config)
+        states = [d.filter for d, _ in items]
+        ue = np.stack([b.ue_xy for _, b in items])
+        results = stepper.step(states, ue, [b.detections for _, b in items])
+        updated = record_steps(items, results, time.time_ns())
+        # "map updated": this chunk's step finished and every device's snapshot (GetMap,
+        # WatchMap, queries) reflects its batch; one clock reading after the chunk
+        stamps = np.fromiter((b.timestamp_ns for _, b in items), np.int64, len(items))
+        return updated, time.time_ns() - stamps[stamps > 0]
 
     # -- stats ---------------------------------------------------------------------------
     def stats_proto(self) -> types_pb2.ServiceStats:

@@ -16,7 +16,7 @@ from radarmap.filter import NumpyBatchStepper, PhdConfig
 from radarmap.measurement import SingleBounceModel, simulate_scans
 from radarmap.scenario import load_scenario
 from radarmap.service import durability
-from radarmap.service.core import Device
+from radarmap.service.core import Device, record_steps
 from radarmap.service.durability import (
     SEGMENT_MAGIC,
     DurabilityError,
@@ -198,7 +198,7 @@ def step(device: Device, stepper: NumpyBatchStepper, raw) -> None:
     device.recent.append(vb.seq)
     device.recent_set.add(vb.seq)
     (result,) = stepper.step([device.filter], vb.ue_xy[None], [vb.detections])
-    device.record(result, vb, now_ns=vb.timestamp_ns + 5)
+    record_steps([(device, vb)], [result], now_ns=vb.timestamp_ns + 5)
 
 
 def assert_same_device(a: Device, b: Device) -> None:

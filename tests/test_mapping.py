@@ -4,7 +4,7 @@ import numpy as np
 
 from radarmap.filter import GaussianMixture, PhdConfig
 from radarmap.landmark import LandmarkType
-from radarmap.mapping import OnlineMap, extract_landmarks, postprocess
+from radarmap.mapping import OnlineMap, extract_landmarks, extract_landmarks_many, postprocess
 
 S, R = int(LandmarkType.SCATTERER), int(LandmarkType.REFLECTOR)
 
@@ -104,3 +104,34 @@ def test_a_point_seen_from_one_direction_only_is_taken_for_a_wall() -> None:
     online = OnlineMap(config)
     types = [online.update(est)[1] for est in passing]
     assert types[-1].tolist() == [int(LandmarkType.SCATTERER)]
+
+
+def test_many_maps_at_once_equal_each_map_alone() -> None:
+    """extract_landmarks_many and OnlineMap.update_many over maps of different sizes (one
+    empty, births shared by id across maps) equal the per-map functions."""
+    rng = np.random.default_rng(5)
+    config = PhdConfig(min_track_samples=2, scatterer_min_aspect_deg=5.0)
+    n_maps = 5
+    together = [OnlineMap(config) for _ in range(n_maps)]
+    alone = [OnlineMap(config) for _ in range(n_maps)]
+    for k in range(30):
+        mixtures, ues = [], rng.normal(size=(n_maps, 2))
+        for i in range(n_maps):
+            n = 0 if i == 2 else int(rng.integers(0, 12))
+            rows = [
+                (int(rng.integers(0, 6)), int(rng.integers(0, 2)), rng.uniform(0, 1),
+                 *rng.normal(size=2))
+                for _ in range(n)
+            ]  # fmt: skip
+            mixtures.append(_mixture(rows))
+        many = extract_landmarks_many([k] * n_maps, ues, mixtures)
+        shown = OnlineMap.update_many(together, many)
+        for i in range(n_maps):
+            one = extract_landmarks(k, ues[i], mixtures[i])
+            for name in ("birth_ids", "types", "xy", "covs", "weights", "ue_xy"):
+                np.testing.assert_array_equal(getattr(many[i], name), getattr(one, name))
+            np.testing.assert_array_equal(shown[i], alone[i].update_rows(one))
+            a, b = together[i].to_arrays(), alone[i].to_arrays()
+            for name in a:
+                np.testing.assert_array_equal(a[name], b[name])
+    assert sum(len(s) for s in shown) > 0

@@ -603,3 +603,55 @@ def test_vectorized_backend_gives_the_numpy_map(scans):
             [(p.start.x_m, p.start.y_m, p.end.x_m, p.end.y_m) for p in m.walls] for m in (g, w)
         ]
         np.testing.assert_allclose(np.array(walls[0]), np.array(walls[1]), atol=1e-9)
+
+
+def test_parallel_step_chunks_equal_stepping_each_device_alone(scans):
+    """A step of 80 devices runs in chunks on two threads (MIN_CHUNK_DEVICES = 32); every
+    device's filter, online map and history equal those of the device stepped on its own."""
+    from radarmap.filter import NumpyBatchStepper
+    from radarmap.filter.config import preset_config
+    from radarmap.filter.vectorized import VectorizedBatchStepper
+    from radarmap.service.core import MIN_CHUNK_DEVICES, Device, MappingCore, record_steps
+    from radarmap.service.validation import validate_batch
+
+    config = preset_config("paper")
+    n_devices, n_steps = 80, 12
+    assert n_devices >= 2 * MIN_CHUNK_DEVICES
+    core = MappingCore(
+        ServiceConfig(backend="vectorized", step_threads=2),
+        lambda c: VectorizedBatchStepper(c),
+        config,
+    )
+    chunked = [Device(f"d{i}", config, 100, False) for i in range(n_devices)]
+    alone = [Device(f"d{i}", config, 100, False) for i in range(n_devices)]
+    stepper = NumpyBatchStepper(config)
+    try:
+        for k in range(n_steps):
+            work = []
+            for i, (dc, da) in enumerate(zip(chunked, alone, strict=True)):
+                s = scans[(7 * i + k) % len(scans)]
+                vb = validate_batch(make_batch(dc.device_id, k + 1, s.ue_xy, s.detections))
+                work.append((dc, vb, None))
+                (result,) = stepper.step([da.filter], vb.ue_xy[None], [vb.detections])
+                record_steps([(da, vb)], [result], 0)
+            calls = core.stats.stepper_calls
+            core._apply(work)
+            assert core.stats.stepper_calls - calls == 2  # two chunks of 40
+    finally:
+        core._executor.shutdown()
+        core._chunk_pool.shutdown()
+    assert core.stats.applied == n_devices * n_steps
+    for dc, da in zip(chunked, alone, strict=True):
+        assert dc.filter.steps == da.filter.steps == n_steps
+        np.testing.assert_allclose(dc.filter.mixture.weights, da.filter.mixture.weights, rtol=1e-9)
+        np.testing.assert_allclose(dc.filter.mixture.means, da.filter.mixture.means, rtol=1e-9)
+        sc, sa = dc.snapshot, da.snapshot
+        assert sc.birth_ids.tolist() == sa.birth_ids.tolist()
+        assert sc.types.tolist() == sa.types.tolist()
+        np.testing.assert_allclose(sc.xy, sa.xy, rtol=1e-9, atol=1e-12)
+        for ec, ea in zip(dc.history, da.history, strict=True):
+            assert ec.birth_ids.tolist() == ea.birth_ids.tolist()
+            np.testing.assert_allclose(ec.weights, ea.weights, rtol=1e-9)
+        oc, oa = dc.online.to_arrays(), da.online.to_arrays()
+        for name in oc:
+            np.testing.assert_allclose(oc[name], oa[name], rtol=1e-9, atol=1e-12)
