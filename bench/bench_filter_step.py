@@ -53,6 +53,12 @@ def median_time(fn, setup, repeats: int, device: str | None) -> float:
     return statistics.median(times)
 
 
+def components(batch) -> int:
+    """Components in use (the device arrays may be longer: a capacity)."""
+    off = batch.mixtures.offsets
+    return int(off[off.shape[0] - 1 :].numpy()[0])
+
+
 def step_bytes(batch, out_batch, n_det: int) -> int:
     """Bytes one step must move: every input read once, every output written once.
 
@@ -62,8 +68,8 @@ def step_bytes(batch, out_batch, n_det: int) -> int:
     Intermediates (pairs, candidates) are not counted: a fused kernel need not store them.
     """
     B = batch.num_ues
-    n_in = batch.mixtures.weights.shape[0]
-    n_out = out_batch.mixtures.weights.shape[0]
+    n_in = components(batch)
+    n_out = components(out_batch)
     read = n_in * COMPONENT_BYTES + 4 * (B + 1) + B * (UE_STATE_BYTES + 16) + 4 * (B + 1)
     read += 16 * n_det
     write = n_out * COMPONENT_BYTES + 4 * (B + 1) + B * (UE_STATE_BYTES + 8) + 4 * n_det
@@ -112,7 +118,7 @@ def bench_case(B: int, J: int, M: int, devices: list[str], repeats: int, numpy_m
             "step_s": t,
             "bytes": nbytes,
             "h100_floor_s": nbytes / H100_BANDWIDTH,
-            "components_out": after.mixtures.weights.shape[0],
+            "components_out": components(after),
         }
     return row
 

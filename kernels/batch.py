@@ -7,12 +7,15 @@ advances all UEs by one step with the kernels of :mod:`radarmap.kernels.phd_kern
 for component, in the same order (missed copies, then gated pairs row-major; clusters by head
 weight descending; the cap keeps the heaviest in cluster order; births last).
 
-Per step the host launches 13 kernels and 3 prefix sums and reads back 3 integers (the numbers
-of pairs, of update candidates and of new components), which size the next allocations.
+Per step the host launches kernels and 3 prefix sums and reads back one status at the end:
+buffers are sized from known bounds (new components <= J_max + 2 M_b per UE) and from the
+numbers of pairs and candidates learnt from earlier steps (:class:`StepCapacity`); a step that
+ran out of capacity writes nothing and is redone (see :meth:`DeviceMixtureBatch.step`).
 """
 
+import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,14 +51,21 @@ def _last(offsets: wp.array) -> int:
     return int(offsets[offsets.shape[0] - 1 :].numpy()[0])
 
 
-def _launch(kernel: wp.Kernel, dim: int, inputs: list, device: str) -> None:
-    if dim > 0:
+def _status(status: wp.array | None, device: str) -> wp.array:
+    """The step's status ([overflow, pairs, candidates]; see capacity_kernel), new if None."""
+    return status if status is not None else wp.zeros(3, dtype=wp.int32, device=device)
+
+
+def _launch(kernel: wp.Kernel, dim: int | tuple[int, ...], inputs: list, device: str) -> None:
+    """wp.launch, skipped when there are no threads."""
+    if math.prod(dim if isinstance(dim, tuple) else (dim,)) > 0:
         wp.launch(kernel, dim=dim, inputs=inputs, device=device)
 
 
 @dataclass
 class Mixtures:
-    """Ragged Gaussian mixtures on a device: UE b owns rows offsets[b]:offsets[b+1]."""
+    """Ragged Gaussian mixtures on a device: UE b owns rows offsets[b]:offsets[b+1]; the
+    arrays may be longer than offsets[-1] (a capacity, so that no step reads counts back)."""
 
     weights: wp.array  # (N,) float64
     means: wp.array  # (N,) vec2d
@@ -93,15 +103,17 @@ class Mixtures:
         )
 
     def to_host(self) -> tuple[GaussianMixture, np.ndarray]:
-        """The flat host mixture and the host offsets."""
+        """The flat host mixture (the used rows) and the host offsets."""
+        offsets = self.offsets.numpy().astype(np.int64)
+        n = int(offsets[-1])
         flat = GaussianMixture(
-            weights=self.weights.numpy(),
-            means=self.means.numpy().reshape(-1, 2),
-            covs=self.covs.numpy().reshape(-1, 2, 2),
-            types=self.types.numpy().astype(np.int8),
-            birth_ids=self.birth_ids.numpy(),
+            weights=self.weights[:n].numpy(),
+            means=self.means[:n].numpy().reshape(-1, 2),
+            covs=self.covs[:n].numpy().reshape(-1, 2, 2),
+            types=self.types[:n].numpy().astype(np.int8),
+            birth_ids=self.birth_ids[:n].numpy(),
         )
-        return flat, self.offsets.numpy().astype(np.int64)
+        return flat, offsets
 
     def split(self) -> list[GaussianMixture]:
         """One host mixture per UE."""
@@ -194,14 +206,21 @@ def pair_likelihoods(
     det_off: wp.array,
     detections: wp.array,
     config: PhdConfig,
+    capacity: int | None = None,
+    status: wp.array | None = None,
 ) -> PairsDevice:
-    """Innovation, Mahalanobis distance, gate, likelihood and eq.-(8) numerator of all pairs."""
+    """Innovation, Mahalanobis distance, gate, likelihood and eq.-(8) numerator of all pairs.
+
+    ``capacity``: pair rows to allocate (None: read the number back); more pairs than that set
+    the overflow flag of ``status``.
+    """
     d = comp_off.device
     B = comp_off.shape[0] - 1
     counts = _empty(B, wp.int32, d)
     _launch(K.pair_counts_kernel, B, [comp_off, det_off, counts], d)
     offsets = _offsets(counts)
-    n = _last(offsets)
+    n = _last(offsets) if capacity is None else capacity
+    _launch(K.capacity_kernel, 1, [offsets, n, 1, _status(status, d)], d)
     out = PairsDevice(
         offsets,
         _empty(n, wp.vec2d, d),
@@ -242,9 +261,16 @@ def update(
     det_off: wp.array,
     n_det: int,
     config: PhdConfig,
+    capacity: int | None = None,
+    status: wp.array | None = None,
 ) -> tuple[Mixtures, wp.array]:
-    """The unreduced posterior (missed copies, then gated pairs) and per-detection gated flags."""
+    """The unreduced posterior (missed copies, then gated pairs) and per-detection gated flags.
+
+    ``capacity``: candidate rows to allocate (None: read the number back); more candidates set
+    the overflow flag of ``status``, and nothing is written once it is set.
+    """
     d = mix.weights.device
+    status = _status(status, d)
     n_pairs = pairs.gate.shape[0]
     denom = _empty(n_det, wp.float64, d)
     gated = _empty(n_det, wp.int32, d)
@@ -258,6 +284,7 @@ def update(
             pairs.numerator,
             pairs.gate,
             config.clutter_intensity,
+            status,
             denom,
             gated,
         ],
@@ -269,8 +296,15 @@ def update(
         wp.utils.array_scan(pairs.gate, gate_scan[1:], inclusive=True)
     B = mix.offsets.shape[0] - 1
     cand_off = _empty(B + 1, wp.int32, d)
-    _launch(K.candidate_offsets_kernel, B + 1, [mix.offsets, pairs.offsets, gate_scan, cand_off], d)
-    cand = Mixtures.allocate(_last(cand_off), cand_off)
+    _launch(
+        K.candidate_offsets_kernel,
+        B + 1,
+        [mix.offsets, pairs.offsets, gate_scan, status, cand_off],
+        d,
+    )
+    n_cand = _last(cand_off) if capacity is None else capacity
+    _launch(K.capacity_kernel, 1, [cand_off, n_cand, 2, status], d)
+    cand = Mixtures.allocate(n_cand, cand_off)
     outs = [cand.weights, cand.means, cand.covs, cand.types, cand.birth_ids]
     _launch(
         K.missed_kernel,
@@ -284,6 +318,7 @@ def update(
             mix.types,
             mix.birth_ids,
             1.0 - config.detection_probability,
+            status,
             *outs,
         ],
         d,
@@ -306,6 +341,7 @@ def update(
             terms.posterior_cov,
             mix.types,
             mix.birth_ids,
+            status,
             *outs,
         ],
         d,
@@ -318,19 +354,95 @@ def reduce(
     out: Mixtures,
     out_slot: wp.array,
     config: PhdConfig,
+    parallel: bool | None = None,
+    status: wp.array | None = None,
 ) -> wp.array:
-    """Prune, merge and cap every UE's mixture into ``out`` at ``out_slot[b]``; the counts."""
+    """Prune, merge and cap every UE's mixture into ``out`` at ``out_slot[b]``; the counts.
+
+    ``parallel``: the parallel kernels (threads per candidate, bit-set merge rows; UEs of more
+    than MERGE_LIMIT kept candidates fall back to reduce_kernel) or reduce_kernel alone (one
+    thread per UE). The default is parallel on CUDA, one thread per UE on the CPU (faster there).
+    """
     d = cand.weights.device
     n = cand.weights.shape[0]
     B = cand.offsets.shape[0] - 1
+    if parallel is None:
+        parallel = wp.get_device(d).is_cuda
+    off, st = cand.offsets, _status(status, d)
     inv = _empty(n, wp.mat22d, d)
     _launch(K.inverse_kernel, n, [cand.covs, inv], d)
     counts = _empty(B, wp.int32, d)
+    order, heads, keep = (_empty(n, wp.int32, d) for _ in range(3))
+    sw, sm, sP = _empty(n, wp.float64, d), _empty(n, wp.vec2d, d), _empty(n, wp.mat22d, d)
+    outs = [out.weights, out.means, out.covs, out.types, out.birth_ids]
+    if parallel:
+        kept, n_heads = _empty(B, wp.int32, d), _empty(B, wp.int32, d)
+        rows = wp.empty((n, K.MERGE_WORDS), dtype=wp.uint64, device=d)
+        absorbed = wp.empty((B, K.MERGE_WORDS), dtype=wp.uint64, device=d)
+        _launch(
+            K.prune_rank_kernel, n, [off, st, cand.weights, config.prune_threshold, order, kept], d
+        )
+        _launch(
+            K.merge_rows_kernel,
+            (n, K.MERGE_WORDS),
+            [off, st, kept, order, cand.means, inv, cand.types, config.merge_threshold, rows],
+            d,
+        )
+        J_max = int(config.max_components)
+        _launch(
+            K.merge_heads_kernel,
+            B,
+            [off, st, kept, J_max, rows, absorbed, heads, n_heads, counts],
+            d,
+        )
+        _launch(
+            K.merge_clusters_kernel,
+            n,
+            [
+                off,
+                st,
+                kept,
+                n_heads,
+                order,
+                heads,
+                rows,
+                cand.weights,
+                cand.means,
+                cand.covs,
+                sw,
+                sm,
+                sP,
+            ],
+            d,
+        )
+        _launch(K.cap_keep_kernel, n, [off, st, n_heads, sw, J_max, keep], d)
+        _launch(
+            K.cap_write_kernel,
+            n,
+            [
+                off,
+                st,
+                n_heads,
+                keep,
+                order,
+                heads,
+                sw,
+                sm,
+                sP,
+                cand.types,
+                cand.birth_ids,
+                out_slot,
+                *outs,
+            ],
+            d,
+        )
+    # last: reduce_kernel's first loop rewrites every UE's ``order`` before it returns
     _launch(
         K.reduce_kernel,
         B,
         [
-            cand.offsets,
+            off,
+            st,
             cand.weights,
             cand.means,
             cand.covs,
@@ -340,18 +452,15 @@ def reduce(
             config.prune_threshold,
             config.merge_threshold,
             int(config.max_components),
-            _empty(n, wp.int32, d),
-            _empty(n, wp.int32, d),
-            _empty(n, wp.int32, d),
-            _empty(n, wp.float64, d),
-            _empty(n, wp.vec2d, d),
-            _empty(n, wp.mat22d, d),
+            K.MERGE_LIMIT if parallel else -1,
+            order,
+            keep,
+            heads,
+            sw,
+            sm,
+            sP,
             out_slot,
-            out.weights,
-            out.means,
-            out.covs,
-            out.types,
-            out.birth_ids,
+            *outs,
             counts,
         ],
         d,
@@ -369,6 +478,7 @@ def births(
     out_slot: wp.array,
     post_count: wp.array,
     config: PhdConfig,
+    status: wp.array | None = None,
 ) -> tuple[wp.array, wp.array]:
     """Births of the ungated detections after each UE's posterior; (total, birth) counts."""
     d = det_off.device
@@ -381,6 +491,7 @@ def births(
         B,
         [
             det_off,
+            _status(status, d),
             detections,
             gated,
             ue,
@@ -415,9 +526,29 @@ class DeviceStepOutput:
     gated: wp.array
 
 
+@dataclass
+class StepCapacity:
+    """Pair and candidate rows a step allocates: learnt from earlier steps (the largest seen
+    plus a quarter), shared by copies of a batch; 0 until a step has run."""
+
+    pairs: int = 0
+    candidates: int = 0
+
+    def learn(self, status: np.ndarray) -> None:
+        """Grow to the numbers of pairs and candidates a step needed (status[1], status[2])."""
+        self.pairs = max(self.pairs, _headroom(int(status[1])))
+        self.candidates = max(self.candidates, _headroom(int(status[2])))
+
+
+def _headroom(n: int) -> int:
+    return n + n // 4 + 64
+
+
 class DeviceMixtureBatch:
     """Every UE's filter state on one device: ragged mixtures plus per-UE ue_prev, birth ids
     and step counters. :meth:`step` advances all UEs in place without per-UE Python work.
+
+    ``parallel_reduce``: which reduction :func:`reduce` runs (None: per device).
     """
 
     def __init__(
@@ -428,6 +559,9 @@ class DeviceMixtureBatch:
         next_birth_id: wp.array,
         steps: wp.array,
         config: PhdConfig | None = None,
+        capacity: StepCapacity | None = None,
+        parallel_reduce: bool | None = None,
+        host_counts: np.ndarray | None = None,
     ) -> None:
         self.mixtures = mixtures
         self.ue_prev = ue_prev
@@ -436,6 +570,9 @@ class DeviceMixtureBatch:
         self.steps = steps
         self.config = config or PhdConfig()
         self.device = mixtures.weights.device
+        self.capacity = capacity or StepCapacity()
+        self.parallel_reduce = parallel_reduce
+        self._host_counts = host_counts  # components per UE while known on the host
 
     @property
     def num_ues(self) -> int:
@@ -447,6 +584,8 @@ class DeviceMixtureBatch:
         states: Sequence[FilterState],
         config: PhdConfig | None = None,
         device: str | None = None,
+        capacity: StepCapacity | None = None,
+        parallel_reduce: bool | None = None,
     ) -> "DeviceMixtureBatch":
         """Upload host filter states (the states are not modified)."""
         device = device or default_device()
@@ -461,6 +600,9 @@ class DeviceMixtureBatch:
             _up(np.array([s.next_birth_id for s in states], dtype=np.int64), wp.int64, device),
             _up(np.array([s.steps for s in states], dtype=np.int64), wp.int64, device),
             config,
+            capacity,
+            parallel_reduce,
+            np.array([len(s.mixture) for s in states], dtype=np.int64),
         )
 
     def to_states(self) -> list[FilterState]:
@@ -475,7 +617,7 @@ class DeviceMixtureBatch:
         ]
 
     def copy(self) -> "DeviceMixtureBatch":
-        """A deep copy on the same device."""
+        """A deep copy on the same device (sharing the learnt step capacity)."""
         m = self.mixtures
         mixtures = Mixtures(*(wp.clone(a) for a in (m.weights, m.means, m.covs, m.types)),
                             wp.clone(m.birth_ids), wp.clone(m.offsets))  # fmt: skip
@@ -486,7 +628,21 @@ class DeviceMixtureBatch:
             wp.clone(self.next_birth_id),
             wp.clone(self.steps),
             self.config,
+            self.capacity,
+            self.parallel_reduce,
+            self._host_counts,
         )
+
+    def _capacities(self, det_off: np.ndarray | None, n_det: int) -> tuple[int, int]:
+        """Pair and candidate rows for this step: exact pairs while the host knows every UE's
+        numbers of components and detections, else the learnt capacity (a guess at first)."""
+        n_comp = self.mixtures.weights.shape[0]
+        if self._host_counts is not None and det_off is not None:
+            pairs = int(np.dot(self._host_counts, np.diff(det_off)))
+        else:
+            pairs = self.capacity.pairs or n_comp * -(-n_det // max(self.num_ues, 1))
+        candidates = self.capacity.candidates or n_comp + pairs // 8 + 64
+        return pairs, min(candidates, n_comp + pairs)
 
     def step(
         self,
@@ -499,10 +655,14 @@ class DeviceMixtureBatch:
         ``detections[detection_offsets[b]:detection_offsets[b+1]]`` ([range_m, azimuth_rad]).
         Host arrays are uploaded; device arrays (vec2d, int32) are used as they are.
 
+        Buffers are sized by :class:`StepCapacity`, so the step only launches kernels and
+        reads back one status (3 integers) at its end; when a stage ran out of capacity, no
+        kernel after it wrote anything, and the step is redone with the capacity it needed.
+
         With ``stage_times``, the device is synchronised after each stage and the stage's wall
         time is added under its name (for profiling; it serialises the launches).
         """
-        d, c = self.device, self.config
+        d = self.device
         clock = [time.perf_counter()]
 
         def stage(name: str) -> None:
@@ -512,43 +672,72 @@ class DeviceMixtureBatch:
                 stage_times[name] = stage_times.get(name, 0.0) + now - clock[0]
                 clock[0] = now
 
+        host_off = None if isinstance(detection_offsets, wp.array) else detection_offsets
         ue = ue_xy if isinstance(ue_xy, wp.array) else _up(ue_xy, wp.vec2d, d)
         det_off = (
             detection_offsets
-            if isinstance(detection_offsets, wp.array)
-            else _up(np.asarray(detection_offsets, dtype=np.int32), wp.int32, d)
+            if host_off is None
+            else _up(np.asarray(host_off, dtype=np.int32), wp.int32, d)
         )
         z = detections if isinstance(detections, wp.array) else _up(detections, wp.vec2d, d)
         if ue.shape[0] != self.num_ues or det_off.shape[0] != self.num_ues + 1:
             raise ValueError("ue_xy and detection_offsets must have one entry per UE")
         stage("upload")
+        pairs_cap, cand_cap = self._capacities(host_off, z.shape[0])
+        while True:
+            status = wp.zeros(3, dtype=wp.int32, device=d)
+            new, out = self._attempt(ue, det_off, z, pairs_cap, cand_cap, status, stage)
+            totals = status.numpy()
+            stage("status")
+            if totals[0] == 0:
+                break
+            pairs_cap = max(pairs_cap, int(totals[1]))
+            cand_cap = max(cand_cap, int(totals[2]), self.mixtures.weights.shape[0] + pairs_cap)
+        self.capacity.learn(totals)
+        self.mixtures = new
+        self._host_counts = None
+        return out
+
+    def _attempt(
+        self,
+        ue: wp.array,
+        det_off: wp.array,
+        z: wp.array,
+        pairs_cap: int,
+        cand_cap: int,
+        status: wp.array,
+        stage: Callable[[str], None],
+    ) -> tuple[Mixtures, DeviceStepOutput]:
+        """One try of :meth:`step` with the given capacities; the state is only changed when
+        status[0] stays 0."""
+        d, c, B = self.device, self.config, self.num_ues
         mix = self.mixtures
         terms = predict_terms(mix, self.ue_prev, self.has_prev, ue, c)
         stage("predict_terms")
-        pairs = pair_likelihoods(mix.offsets, terms, det_off, z, c)
+        pairs = pair_likelihoods(mix.offsets, terms, det_off, z, c, pairs_cap, status)
         stage("pairs")
-        cand, gated = update(mix, terms, pairs, det_off, z.shape[0], c)
+        cand, gated = update(mix, terms, pairs, det_off, z.shape[0], c, cand_cap, status)
         stage("update")
-        B = self.num_ues
         slot = _empty(B + 1, wp.int32, d)
         _launch(K.slot_kernel, B + 1, [det_off, int(c.max_components), slot], d)
-        padded = Mixtures.allocate(_last(slot), slot)
+        n_out = B * int(c.max_components) + 2 * z.shape[0]  # slot[B]
+        padded = Mixtures.allocate(n_out, slot)
         stage("allocate")
-        post_count = reduce(cand, padded, slot, c)
+        post_count = reduce(cand, padded, slot, c, self.parallel_reduce, status)
         stage("reduce")
         total, n_birth = births(
-            det_off, z, gated, ue, self.next_birth_id, padded, slot, post_count, c
+            det_off, z, gated, ue, self.next_birth_id, padded, slot, post_count, c, status
         )
-        _launch(K.advance_ue_kernel, B, [ue, self.ue_prev, self.has_prev, self.steps], d)
+        _launch(K.advance_ue_kernel, B, [ue, self.ue_prev, self.has_prev, self.steps, status], d)
         stage("births")
-        new_off = _offsets(total)
-        new = Mixtures.allocate(_last(new_off), new_off)
+        new = Mixtures.allocate(n_out, _offsets(total))
         _launch(
             K.compact_kernel,
-            new.weights.shape[0],
+            n_out,
             [
-                new_off,
+                new.offsets,
                 slot,
+                status,
                 padded.weights,
                 padded.means,
                 padded.covs,
@@ -562,9 +751,8 @@ class DeviceMixtureBatch:
             ],
             d,
         )
-        self.mixtures = new
         stage("compact")
-        return DeviceStepOutput(post_count, n_birth, gated)
+        return new, DeviceStepOutput(post_count, n_birth, gated)
 
 
 class WarpBatchStepper:
@@ -572,9 +760,16 @@ class WarpBatchStepper:
     :meth:`radarmap.filter.phd.NumpyBatchStepper.step` (states advanced in place).
     """
 
-    def __init__(self, config: PhdConfig | None = None, device: str | None = None) -> None:
+    def __init__(
+        self,
+        config: PhdConfig | None = None,
+        device: str | None = None,
+        parallel_reduce: bool | None = None,
+    ) -> None:
         self.config = config or PhdConfig()
         self.device = device or default_device()
+        self.parallel_reduce = parallel_reduce
+        self.capacity = StepCapacity()  # learnt over calls
         init_warp()
 
     def step(
@@ -587,7 +782,9 @@ class WarpBatchStepper:
         ue_xy, dets = batch_inputs(states, ue_xy, detections)
         det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
         flat_dets = np.concatenate(dets) if dets else np.zeros((0, 2))
-        batch = DeviceMixtureBatch.from_states(states, self.config, self.device)
+        batch = DeviceMixtureBatch.from_states(
+            states, self.config, self.device, self.capacity, self.parallel_reduce
+        )
         out = batch.step(ue_xy, det_off, flat_dets)
         flat, off = batch.mixtures.to_host()
         n_post = out.posterior_count.numpy()

@@ -4,7 +4,9 @@
 Layout: UE b owns components ``comp_off[b]:comp_off[b+1]``, detections
 ``det_off[b]:det_off[b+1]`` and pairs ``pair_off[b]:pair_off[b+1]`` with
 pair_off = prefix sum of J_b M_b; pair p of UE b is (i, j) = divmod(p, M_b) (row-major, as
-numpy's (J, M) matrices). A thread finds its UE by a binary search of the offsets.
+numpy's (J, M) matrices). A thread finds its UE by a binary search of the offsets. Arrays
+may be longer than their offsets' last entry (a capacity): threads past it return, and
+kernels after a stage that ran out of capacity return once ``status[0]`` is set.
 
 Each kernel's numpy twin is named in its docstring; the kernels follow the twins' operation
 order so that results agree to rounding.
@@ -32,6 +34,18 @@ mat22d = wp.mat22d
 def owner(offsets: wp.array(dtype=i32), k: int) -> int:
     """The UE b with offsets[b] <= k < offsets[b+1]."""
     return wp.lower_bound(offsets, k + 1) - 1
+
+
+@wp.func
+def used(offsets: wp.array(dtype=i32), k: int) -> bool:
+    """Whether row k is in use (arrays may be longer than offsets[-1], their capacity)."""
+    return k < offsets[offsets.shape[0] - 1]
+
+
+@wp.func
+def overflowed(status: wp.array(dtype=i32)) -> bool:
+    """Whether an earlier stage of this step ran out of capacity (the step is then redone)."""
+    return status[0] != 0
 
 
 @wp.func
@@ -88,6 +102,8 @@ def predict_terms_kernel(
     log_norm = -log(2 pi sqrt(det S)).
     """
     k = wp.tid()
+    if not used(comp_off, k):
+        return
     b = owner(comp_off, k)
     now = ue[b]
     prev = now
@@ -163,9 +179,13 @@ def pair_kernel(
     """updater.pair_likelihoods for one (i, j), plus the numerator of eq. (8).
 
     nu = [z_d - h_d, wrap(z_theta - h_theta)], d2 = nu^T S_i^-1 nu, gate = d2 <= T_G,
-    q = exp(log_norm_i - d2 / 2), numer = P_D w_i q inside the gate, else 0.
+    q = exp(log_norm_i - d2 / 2), numer = P_D w_i q inside the gate, else 0. Rows past the
+    last pair (capacity) get gate 0.
     """
     t = wp.tid()
+    if not used(pair_off, t):
+        gate_out[t] = 0
+        return
     b = owner(pair_off, t)
     p = t - pair_off[b]
     n_det = det_off[b + 1] - det_off[b]
@@ -197,11 +217,14 @@ def detection_norm_kernel(
     numer: wp.array(dtype=f64),
     gate: wp.array(dtype=i32),
     clutter: f64,
+    status: wp.array(dtype=i32),
     denom_out: wp.array(dtype=f64),
     gated_out: wp.array(dtype=i32),
 ):
     """Per detection j: lambda_c + sum_i numer_ij (i in order) and whether any i gated j."""
     j = wp.tid()
+    if overflowed(status):
+        return
     b = owner(det_off, j)
     n_det = det_off[b + 1] - det_off[b]
     t = pair_off[b] + (j - det_off[b])
@@ -220,10 +243,13 @@ def candidate_offsets_kernel(
     comp_off: wp.array(dtype=i32),
     pair_off: wp.array(dtype=i32),
     gate_scan: wp.array(dtype=i32),
+    status: wp.array(dtype=i32),
     cand_off: wp.array(dtype=i32),
 ):
     """cand_off[b] = comp_off[b] + (gated pairs of UEs before b); one entry per b in 0..B."""
     b = wp.tid()
+    if overflowed(status):
+        return
     cand_off[b] = comp_off[b] + gate_scan[pair_off[b]]
 
 
@@ -237,6 +263,7 @@ def missed_kernel(
     types: wp.array(dtype=i32),
     birth_ids: wp.array(dtype=i64),
     miss: f64,
+    status: wp.array(dtype=i32),
     cw: wp.array(dtype=f64),
     cm: wp.array(dtype=vec2d),
     cP: wp.array(dtype=mat22d),
@@ -245,6 +272,8 @@ def missed_kernel(
 ):
     """The missed-detection copy (1 - P_D) w_i of component i, first in its UE's posterior."""
     k = wp.tid()
+    if overflowed(status) or not used(comp_off, k):
+        return
     b = owner(comp_off, k)
     pos = cand_off[b] + (k - comp_off[b])
     cw[pos] = miss * w_pred[k]
@@ -270,6 +299,7 @@ def detected_kernel(
     P_post: wp.array(dtype=mat22d),
     types: wp.array(dtype=i32),
     birth_ids: wp.array(dtype=i64),
+    status: wp.array(dtype=i32),
     cw: wp.array(dtype=f64),
     cm: wp.array(dtype=vec2d),
     cP: wp.array(dtype=mat22d),
@@ -281,7 +311,7 @@ def detected_kernel(
     w = numer_ij / denom_j, m = m_i + K_i nu_ij, P = P_post_i.
     """
     t = wp.tid()
-    if gate[t] == 0:
+    if overflowed(status) or gate[t] == 0:
         return
     b = owner(pair_off, t)
     p = t - pair_off[b]
@@ -311,6 +341,7 @@ def inverse_kernel(covs: wp.array(dtype=mat22d), inv_out: wp.array(dtype=mat22d)
 @wp.kernel
 def reduce_kernel(
     cand_off: wp.array(dtype=i32),
+    status: wp.array(dtype=i32),
     cw: wp.array(dtype=f64),
     cm: wp.array(dtype=vec2d),
     cP: wp.array(dtype=mat22d),
@@ -320,6 +351,7 @@ def reduce_kernel(
     prune_threshold: f64,
     merge_threshold: f64,
     max_components: int,
+    min_kept: int,
     order: wp.array(dtype=i32),
     label: wp.array(dtype=i32),
     head: wp.array(dtype=i32),
@@ -341,14 +373,19 @@ def reduce_kernel(
     cluster is w = sum w_i, m = sum w_i m_i / w, P = sum w_i (P_i + (m - m_i)(m - m_i)^T) / w
     with its head's type and birth id (left as is when no cluster has two members); cap: keep
     the J_max heaviest (stable), in cluster order. Scratch arrays share the candidates' layout.
+    Only UEs of more than ``min_kept`` kept candidates are reduced (the others return; -1: all).
     """
     b = wp.tid()
+    if overflowed(status):
+        return
     base = cand_off[b]
     n = int(0)
     for k in range(cand_off[b + 1] - base):
         if cw[base + k] >= prune_threshold:
             order[base + n] = base + k
             n = n + 1
+    if n <= min_kept:
+        return
     for a in range(1, n):
         key = order[base + a]
         wk = cw[key]
@@ -432,9 +469,285 @@ def reduce_kernel(
     out_count[b] = kept
 
 
+MERGE_WORDS = wp.constant(
+    4
+)  # bit-set words per row of the parallel merge: UEs of up to 256 kept candidates
+MERGE_LIMIT = wp.constant(64 * MERGE_WORDS)
+ONE = wp.constant(wp.uint64(1))
+
+
+@wp.func
+def kept_count(cand_off: wp.array(dtype=i32), kept: wp.array(dtype=i32), b: int) -> int:
+    """UE b's number of kept candidates (kept[b] is only written for UEs with candidates)."""
+    n = int(0)
+    if cand_off[b + 1] > cand_off[b]:
+        n = kept[b]
+    return n
+
+
+@wp.func
+def merge_distance2(d: vec2d, P_inv: mat22d) -> f64:
+    """d^T P^-1 d, in reduce_kernel's operation order."""
+    return d[0] * (P_inv[0, 0] * d[0] + P_inv[0, 1] * d[1]) + d[1] * (
+        P_inv[1, 0] * d[0] + P_inv[1, 1] * d[1]
+    )
+
+
+@wp.func
+def is_member(rows: wp.array2d(dtype=wp.uint64), row: int, c: int) -> bool:
+    """Whether bit c of a merge row is set."""
+    return ((rows[row, c // 64] >> wp.uint64(c % 64)) & ONE) != wp.uint64(0)
+
+
+@wp.kernel
+def prune_rank_kernel(
+    cand_off: wp.array(dtype=i32),
+    status: wp.array(dtype=i32),
+    cw: wp.array(dtype=f64),
+    prune_threshold: f64,
+    sorted_cand: wp.array(dtype=i32),
+    kept: wp.array(dtype=i32),
+):
+    """Parallel reduce, steps 1-2 (prune, stable sort by weight descending), per candidate k.
+
+    A kept candidate's rank is the number of kept candidates of its UE that precede it
+    (heavier, or as heavy and earlier); sorted_cand[base + rank] = k. The UE's first
+    candidate writes kept[b].
+    """
+    k = wp.tid()
+    if overflowed(status) or not used(cand_off, k):
+        return
+    b = owner(cand_off, k)
+    base = cand_off[b]
+    wk = cw[k]
+    rank = int(0)
+    n = int(0)
+    for e in range(base, cand_off[b + 1]):
+        we = cw[e]
+        if we >= prune_threshold:
+            n = n + 1
+            if we > wk or (we == wk and e < k):
+                rank = rank + 1
+    if wk >= prune_threshold:
+        sorted_cand[base + rank] = k
+    if k == base:
+        kept[b] = n
+
+
+@wp.kernel
+def merge_rows_kernel(
+    cand_off: wp.array(dtype=i32),
+    status: wp.array(dtype=i32),
+    kept: wp.array(dtype=i32),
+    sorted_cand: wp.array(dtype=i32),
+    cm: wp.array(dtype=vec2d),
+    cP_inv: wp.array(dtype=mat22d),
+    ctype: wp.array(dtype=i32),
+    merge_threshold: f64,
+    rows: wp.array2d(dtype=wp.uint64),
+):
+    """Parallel reduce, step 3 (the merge gate), per (sorted position a, word w).
+
+    Bit c - 64 w of rows[base + a, w]: c > a is of a's type and
+    (m_c - m_a)^T P_c^-1 (m_c - m_a) <= U (a, c sorted positions of one UE).
+    """
+    k, w = wp.tid()
+    if overflowed(status) or not used(cand_off, k):
+        return
+    b = owner(cand_off, k)
+    base = cand_off[b]
+    a = k - base
+    n = kept[b]
+    if a >= n or n > MERGE_LIMIT:
+        return
+    head = sorted_cand[k]
+    mj = cm[head]
+    tj = ctype[head]
+    lo = 64 * w
+    bits = wp.uint64(0)
+    for c in range(wp.max(lo, a + 1), wp.min(lo + 64, n)):
+        ii = sorted_cand[base + c]
+        if ctype[ii] == tj:
+            if merge_distance2(cm[ii] - mj, cP_inv[ii]) <= merge_threshold:
+                bits = bits | (ONE << wp.uint64(c - lo))
+    rows[k, w] = bits
+
+
+@wp.kernel
+def merge_heads_kernel(
+    cand_off: wp.array(dtype=i32),
+    status: wp.array(dtype=i32),
+    kept: wp.array(dtype=i32),
+    max_components: int,
+    rows: wp.array2d(dtype=wp.uint64),
+    absorbed: wp.array2d(dtype=wp.uint64),
+    heads: wp.array(dtype=i32),
+    n_heads: wp.array(dtype=i32),
+    out_count: wp.array(dtype=i32),
+):
+    """Parallel reduce, step 4 (greedy cluster heads), per UE b, on bit sets.
+
+    In weight order, a candidate not absorbed by an earlier head is a head; its row less
+    the absorbed set becomes its members (rows[base + a] is overwritten) and joins the
+    absorbed set. UEs of more than MERGE_LIMIT kept candidates get no heads (reduce_kernel
+    handles them).
+    """
+    b = wp.tid()
+    if overflowed(status):
+        return
+    n = kept_count(cand_off, kept, b)
+    if n > MERGE_LIMIT:
+        n_heads[b] = 0
+        return
+    base = cand_off[b]
+    for w in range(MERGE_WORDS):
+        absorbed[b, w] = wp.uint64(0)
+    h = int(0)
+    for a in range(n):
+        if not is_member(absorbed, b, a):
+            heads[base + h] = a
+            for w in range(MERGE_WORDS):
+                r = rows[base + a, w]
+                rows[base + a, w] = r & ~absorbed[b, w]
+                absorbed[b, w] = absorbed[b, w] | r
+            h = h + 1
+    n_heads[b] = h
+    out_count[b] = wp.min(h, max_components)
+
+
+@wp.kernel
+def merge_clusters_kernel(
+    cand_off: wp.array(dtype=i32),
+    status: wp.array(dtype=i32),
+    kept: wp.array(dtype=i32),
+    n_heads: wp.array(dtype=i32),
+    sorted_cand: wp.array(dtype=i32),
+    heads: wp.array(dtype=i32),
+    rows: wp.array2d(dtype=wp.uint64),
+    cw: wp.array(dtype=f64),
+    cm: wp.array(dtype=vec2d),
+    cP: wp.array(dtype=mat22d),
+    sw: wp.array(dtype=f64),
+    sm: wp.array(dtype=vec2d),
+    sP: wp.array(dtype=mat22d),
+):
+    """Parallel reduce, step 5 (moment-matched merge), per cluster h = k - base.
+
+    The head and its members in weight order, summed as in reduce_kernel: w = sum w_i,
+    m = sum w_i m_i / w, P = sum w_i (P_i + (m - m_i)(m - m_i)^T) / w; a UE without any
+    merge keeps its sorted candidates as they are.
+    """
+    k = wp.tid()
+    if overflowed(status) or not used(cand_off, k):
+        return
+    b = owner(cand_off, k)
+    base = cand_off[b]
+    nh = n_heads[b]
+    if k - base >= nh:
+        return
+    a = heads[k]
+    if nh == kept[b]:
+        ii = sorted_cand[base + a]
+        sw[k] = cw[ii]
+        sm[k] = cm[ii]
+        sP[k] = cP[ii]
+        return
+    n = kept[b]
+    row = base + a
+    w = f64(0.0)
+    m = vec2d(f64(0.0), f64(0.0))
+    for c in range(a, n):
+        if c == a or is_member(rows, row, c):
+            ii = sorted_cand[base + c]
+            w = w + cw[ii]
+            m = m + cw[ii] * cm[ii]
+    m = m / w
+    P = mat22d(f64(0.0), f64(0.0), f64(0.0), f64(0.0))
+    for c in range(a, n):
+        if c == a or is_member(rows, row, c):
+            ii = sorted_cand[base + c]
+            s = cm[ii] - m
+            P = P + cw[ii] * (cP[ii] + wp.outer(s, s))
+    sw[k] = w
+    sm[k] = m
+    sP[k] = P / w
+
+
+@wp.kernel
+def cap_keep_kernel(
+    cand_off: wp.array(dtype=i32),
+    status: wp.array(dtype=i32),
+    n_heads: wp.array(dtype=i32),
+    sw: wp.array(dtype=f64),
+    max_components: int,
+    keep: wp.array(dtype=i32),
+):
+    """Parallel reduce, step 6a (cap), per cluster: kept when fewer than J_max clusters of
+    its UE are heavier (or as heavy and earlier)."""
+    k = wp.tid()
+    if overflowed(status) or not used(cand_off, k):
+        return
+    b = owner(cand_off, k)
+    base = cand_off[b]
+    nh = n_heads[b]
+    h = k - base
+    if h >= nh:
+        return
+    rank = int(0)
+    if nh > max_components:
+        wc = sw[k]
+        for e in range(nh):
+            we = sw[base + e]
+            if we > wc or (we == wc and e < h):
+                rank = rank + 1
+    keep[k] = wp.where(rank < max_components, 1, 0)
+
+
+@wp.kernel
+def cap_write_kernel(
+    cand_off: wp.array(dtype=i32),
+    status: wp.array(dtype=i32),
+    n_heads: wp.array(dtype=i32),
+    keep: wp.array(dtype=i32),
+    sorted_cand: wp.array(dtype=i32),
+    heads: wp.array(dtype=i32),
+    sw: wp.array(dtype=f64),
+    sm: wp.array(dtype=vec2d),
+    sP: wp.array(dtype=mat22d),
+    ctype: wp.array(dtype=i32),
+    cbid: wp.array(dtype=i64),
+    out_off: wp.array(dtype=i32),
+    ow: wp.array(dtype=f64),
+    om: wp.array(dtype=vec2d),
+    oP: wp.array(dtype=mat22d),
+    otype: wp.array(dtype=i32),
+    obid: wp.array(dtype=i64),
+):
+    """Parallel reduce, step 6b (cap), per kept cluster: written after the kept clusters
+    before it, with its head's type and birth id."""
+    k = wp.tid()
+    if overflowed(status) or not used(cand_off, k):
+        return
+    b = owner(cand_off, k)
+    base = cand_off[b]
+    h = k - base
+    if h >= n_heads[b] or keep[k] == 0:
+        return
+    dst = out_off[b]
+    for e in range(h):
+        dst = dst + keep[base + e]
+    first = sorted_cand[base + heads[k]]
+    ow[dst] = sw[k]
+    om[dst] = sm[k]
+    oP[dst] = sP[k]
+    otype[dst] = ctype[first]
+    obid[dst] = cbid[first]
+
+
 @wp.kernel
 def births_kernel(
     det_off: wp.array(dtype=i32),
+    status: wp.array(dtype=i32),
     detections: wp.array(dtype=vec2d),
     det_gated: wp.array(dtype=i32),
     ue: wp.array(dtype=vec2d),
@@ -458,6 +771,8 @@ def births_kernel(
     detection order from next_birth_id[b], which advances by their number.
     """
     b = wp.tid()
+    if overflowed(status):
+        return
     first = det_off[b]
     n_det = det_off[b + 1] - first
     n_birth = int(0)
@@ -496,9 +811,12 @@ def advance_ue_kernel(
     ue_prev: wp.array(dtype=vec2d),
     has_prev: wp.array(dtype=i32),
     steps: wp.array(dtype=i64),
+    status: wp.array(dtype=i32),
 ):
     """ue_prev = ue, steps += 1 for every UE."""
     b = wp.tid()
+    if overflowed(status):
+        return
     ue_prev[b] = ue[b]
     has_prev[b] = 1
     steps[b] = steps[b] + wp.int64(1)
@@ -508,6 +826,7 @@ def advance_ue_kernel(
 def compact_kernel(
     new_off: wp.array(dtype=i32),
     src_off: wp.array(dtype=i32),
+    status: wp.array(dtype=i32),
     sw: wp.array(dtype=f64),
     sm: wp.array(dtype=vec2d),
     sP: wp.array(dtype=mat22d),
@@ -521,6 +840,8 @@ def compact_kernel(
 ):
     """Gather UE b's components from its padded slot src_off[b] to new_off[b] (no gaps)."""
     k = wp.tid()
+    if overflowed(status) or not used(new_off, k):
+        return
     b = owner(new_off, k)
     s = src_off[b] + (k - new_off[b])
     w[k] = sw[s]
@@ -546,3 +867,16 @@ def slot_kernel(det_off: wp.array(dtype=i32), max_components: int, slot: wp.arra
     """Padded output slot of UE b: b J_max + 2 (detections before b), for b in 0..B."""
     b = wp.tid()
     slot[b] = b * max_components + 2 * det_off[b]
+
+
+@wp.kernel
+def capacity_kernel(
+    offsets: wp.array(dtype=i32), capacity: int, entry: int, status: wp.array(dtype=i32)
+):
+    """status[entry] = offsets[-1] (rows needed); status[0] = 1 when that exceeds capacity."""
+    if overflowed(status):
+        return
+    total = offsets[offsets.shape[0] - 1]
+    status[entry] = total
+    if total > capacity:
+        status[0] = 1

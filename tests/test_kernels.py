@@ -194,22 +194,26 @@ def clustered_mixture(rng: np.random.Generator, n: int) -> GaussianMixture:
     return m
 
 
+@pytest.mark.parametrize("parallel", [False, True], ids=["per-ue", "parallel"])
 @pytest.mark.parametrize("max_components", [50, 4])
-def test_reduce_matches_numpy(max_components: int) -> None:
+def test_reduce_matches_numpy(max_components: int, parallel: bool) -> None:
+    """Both reduce paths; the UE of 400 candidates (> MERGE_LIMIT kept) takes the fallback."""
     config = PhdConfig(max_components=max_components, merge_threshold=4.0)
     rng = np.random.default_rng(4)
-    mixtures = [clustered_mixture(rng, n) for n in (0, 1, 2, 9, 40, 120, 5)]
+    sizes = (0, 1, 2, 9, 40, 120, 5, 400, 70)
+    mixtures = [clustered_mixture(rng, n) for n in sizes]
+    assert len(MixtureReducer(config.prune_threshold, 4.0, 1).prune(mixtures[7])) > 256
     cand = kb.Mixtures.from_host(mixtures, DEVICE)
     B = len(mixtures)
-    slot = wp.array(np.arange(B + 1, dtype=np.int32) * 200, dtype=wp.int32, device=DEVICE)
-    out = kb.Mixtures.allocate(200 * B, slot)
-    counts = kb.reduce(cand, out, slot, config).numpy()
+    slot = wp.array(np.arange(B + 1, dtype=np.int32) * 500, dtype=wp.int32, device=DEVICE)
+    out = kb.Mixtures.allocate(500 * B, slot)
+    counts = kb.reduce(cand, out, slot, config, parallel=parallel).numpy()
     flat, _ = out.to_host()
     reducer = MixtureReducer(config.prune_threshold, config.merge_threshold, max_components)
     merged = 0
     for b, m in enumerate(mixtures):
         ref = reducer.reduce(m)
-        same_mixture(ref, flat.select(slice(200 * b, 200 * b + counts[b])))
+        same_mixture(ref, flat.select(slice(500 * b, 500 * b + counts[b])))
         merged += len(reducer.prune(m)) - len(reducer.merge(reducer.prune(m)))
     assert merged > 10
 
@@ -247,13 +251,13 @@ def test_births_match_numpy() -> None:
         assert ids_d.numpy()[b] == next_ids[b] + n_birth.numpy()[b]
 
 
-def run_both(config: PhdConfig, steps, states=None):
+def run_both(config: PhdConfig, steps, states=None, parallel_reduce: bool | None = None):
     """Run numpy and Warp steppers side by side; assert equal results at every step."""
     B = len(steps[0][0])
     ref_states = states or [FilterState() for _ in range(B)]
     got_states = copy.deepcopy(ref_states)
     ref_stepper = NumpyBatchStepper(config)
-    got_stepper = kb.WarpBatchStepper(config, DEVICE)
+    got_stepper = kb.WarpBatchStepper(config, DEVICE, parallel_reduce)
     for ue, dets in steps:
         ref = ref_stepper.step(ref_states, ue, dets)
         got = got_stepper.step(got_states, ue, dets)
@@ -292,14 +296,56 @@ def test_whole_step_single_ue() -> None:
     run_both(PhdConfig(), corridor_walk(1, 8, seed=8))
 
 
-def test_whole_step_ues_far_apart_in_size() -> None:
+@pytest.mark.parametrize("parallel", [False, True], ids=["per-ue", "parallel"])
+def test_whole_step_ues_far_apart_in_size(parallel: bool) -> None:
     big, ue_big, dets_big = dense_batch(1, 200, 60, seed=9)
     small, ue_small, dets_small = dense_batch(2, 1, 1, seed=10)
     states = big + small + [FilterState()]
     ue = np.concatenate([ue_big, ue_small, [[3.0, 4.0]]])
     dets = dets_big + dets_small + [np.array([[2.0, 0.5]])]
     drift = [(ue + 0.3 * k, [z + np.array([0.01 * k, 0.0]) for z in dets]) for k in range(3)]
-    run_both(PhdConfig(), drift, states)
+    run_both(PhdConfig(), drift, states, parallel)
+
+
+@pytest.mark.parametrize(
+    "config",
+    [PhdConfig(), PhdConfig(reflector_jacobian="paper", max_components=6, merge_threshold=4.0)],
+    ids=["paper-defaults", "paper-jacobian-cap6"],
+)
+def test_whole_step_parallel_reduce(config: PhdConfig) -> None:
+    """The parallel reduction (the CUDA default) in whole steps on the CPU device."""
+    states = run_both(config, corridor_walk(5, 10, seed=6, clutter=3), parallel_reduce=True)
+    assert sum(len(s.mixture) for s in states) > 20
+
+
+def test_device_step_redone_when_out_of_capacity() -> None:
+    """Device inputs (no host bound on the pairs) and a capacity far too small: every stage
+    after the overflow writes nothing, the step is redone, and the capacity is learnt."""
+    states, ue, dets = dense_batch(4, 30, 12, seed=12)
+    det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
+    capacity = kb.StepCapacity(pairs=5, candidates=5)
+    batch = kb.DeviceMixtureBatch.from_states(states, device=DEVICE, capacity=capacity)
+    args = (
+        wp.array(ue, dtype=wp.vec2d, device=DEVICE),
+        wp.array(det_off, dtype=wp.int32, device=DEVICE),
+        wp.array(np.concatenate(dets), dtype=wp.vec2d, device=DEVICE),
+    )
+    ref = copy.deepcopy(states)
+    stepper = NumpyBatchStepper()
+    for k in range(3):
+        results = stepper.step(ref, ue, dets)
+        out = batch.step(*args)
+        np.testing.assert_array_equal(
+            out.posterior_count.numpy(), [len(r.posterior) for r in results]
+        )
+        for r, t in zip(ref, batch.to_states(), strict=True):
+            same_mixture(r.mixture, t.mixture)
+            assert (r.next_birth_id, r.steps) == (t.next_birth_id, t.steps)
+        if k == 0:
+            assert capacity.pairs >= sum(
+                len(s.mixture) * len(z) for s, z in zip(states, dets, strict=True)
+            )
+    assert batch.copy().capacity is capacity
 
 
 def test_device_batch_round_trip_and_steps() -> None:
