@@ -27,7 +27,8 @@ use_source_tree()
 import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
 
-from radarmap.filter.phd import NumpyBatchStepper  # noqa: E402
+from radarmap.filter.config import PhdConfig  # noqa: E402
+from radarmap.filter.phd import FilterState, NumpyBatchStepper  # noqa: E402
 from radarmap.filter.vectorized import VectorizedBatchStepper  # noqa: E402
 from radarmap.kernels import batch as kb  # noqa: E402
 from radarmap.kernels import synthetic  # noqa: E402
@@ -149,6 +150,45 @@ def host_overhead(device: str, repeats: int) -> float:
     return median_time(lambda b: b.step(ue, off, z), batch0.copy, repeats, device)
 
 
+def check_against_numpy(device: str) -> dict:
+    """The Warp stepper on ``device`` against the numpy reference, step by step from the same
+    state (chained steps amplify rounding): the 10 steps of a 300-UE corridor walk and one
+    dense B = 2000, J = 50, M = 30 step. ``ok``: equal component counts and
+    weights and means within the kernel tests' tolerance (rtol 1e-9, atol 1e-12)."""
+    config = PhdConfig()
+    ok, worst = True, 0.0
+
+    def compare(ref_states, got_states) -> None:
+        nonlocal ok, worst
+        for a, b in zip(ref_states, got_states, strict=True):
+            if len(a.mixture) != len(b.mixture):
+                ok = False
+                continue
+            for x, y in (
+                (a.mixture.weights, b.mixture.weights),
+                (a.mixture.means, b.mixture.means),
+            ):
+                ok &= bool(np.allclose(y, x, rtol=1e-9, atol=1e-12))
+                big = np.abs(x) > 1e-6
+                if big.any():
+                    worst = max(worst, float(np.max(np.abs(x - y)[big] / np.abs(x)[big])))
+
+    walk = synthetic.corridor_walk(300, 10, seed=3)
+    ref = [FilterState() for _ in range(300)]
+    numpy_stepper, warp_stepper = NumpyBatchStepper(config), kb.WarpBatchStepper(config, device)
+    for ue, dets in walk:
+        got = copy.deepcopy(ref)
+        numpy_stepper.step(ref, ue, dets)
+        warp_stepper.step(got, ue, dets)
+        compare(ref, got)
+    states, ue, dets = synthetic.dense_batch(2000, 50, 30, seed=4)
+    ref, got = copy.deepcopy(states), copy.deepcopy(states)
+    numpy_stepper.step(ref, ue, dets)
+    kb.WarpBatchStepper(config, device).step(got, ue, dets)
+    compare(ref, got)
+    return {"ok": ok, "max_rel_err_above_1e-6": worst}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", action="append", default=None,
@@ -174,6 +214,9 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row), flush=True)
     warp_devices = ([] if args.skip_cpu else ["cpu"]) + extra
+    checks = {d: check_against_numpy(d) for d in extra}
+    for d, c in checks.items():
+        print(f"check {d} against numpy: {json.dumps(c)}", flush=True)
     overhead = {d: host_overhead(d, 20) for d in warp_devices}
     stages = {d: stage_profile(10_000, 50, 30, d, 3) for d in extra}
 
@@ -182,6 +225,7 @@ def main() -> None:
         "warp": wp.__version__,
         "devices": {d: str(wp.get_device(d).name) for d in warp_devices},
         "rows": rows,
+        "check_against_numpy": checks,
         "host_overhead_s": overhead,
         "stage_s_B10000": stages,
     }

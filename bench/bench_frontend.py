@@ -6,8 +6,12 @@ correlated (Warp kernel) and detected, plus the single-path detection accuracy.
 Timings (median of ``--repeats``): ``correlate_device_s`` the two kernel launches on data
 already on the device (synchronised); ``correlate_total_s`` including the host -> device copy
 of ``y`` and ``x`` and the copy back; ``detect_s`` the detector (numpy, host);
-``sweep_s`` = correlate_total + detect. Bytes moved by launch 1: ``y`` and ``x`` complex64
-(2 x 63.9 MB) read plus ``Hhat`` written; the floor at 3.35 TB/s (H100 SXM HBM3) is reported.
+``sweep_s`` = correlate_total + detect; ``detect_device_s`` the Warp detector
+(:class:`radarmap.kernels.detection.DeviceDetector`) on the correlation output already on the
+device, including its scalar read-backs and bringing the detections back; ``sweep_device_s``
+the two correlation launches plus the device detection (data on the device). Bytes moved by
+launch 1: ``y`` and ``x`` complex64 (2 x 63.9 MB) read plus ``Hhat`` written; the floor at
+3.35 TB/s (H100 SXM HBM3) is reported.
 Writes ``DIR/bench_frontend.json``.
 
 ``--compare-l1`` instead compares the detector's estimator (parabolic + zoom-DFT range, ML
@@ -32,6 +36,7 @@ from benchlib import use_source_tree
 
 use_source_tree()
 from radarmap.kernels.correlation import _as_vec2, correlate_warp, correlation_kernels  # noqa: E402
+from radarmap.kernels.detection import DeviceDetector  # noqa: E402
 from radarmap.propagation import PathSet  # noqa: E402
 from radarmap.radar import Frontend, RadarConfig, single_path_accuracy, wall_echo  # noqa: E402
 from radarmap.radar.correlation import correlate_numpy  # noqa: E402
@@ -140,6 +145,21 @@ def main() -> int:
     detect_s = _median_time(lambda: detector.detect(h, r), args.repeats)
     dets = detector.detect(h, r)
 
+    # Device detection on the correlation output left on the device (warm-up compiles).
+    device_detector = DeviceDetector(cfg, detector.config, dev)
+    dets_dev = device_detector.detect(h_d, r_d)
+    detect_device_s = _median_time(lambda: device_detector.detect(h_d, r_d), args.repeats, dev)
+
+    def sweep_device() -> None:
+        launches()
+        device_detector.detect(h_d, r_d)
+
+    sweep_device_s = _median_time(sweep_device, args.repeats, sync=dev)
+    same = len(dets_dev) == len(dets) and bool(
+        np.array_equal(dets_dev.beam, dets.beam) and np.array_equal(dets_dev.bin, dets.bin)
+    )
+    dz = float(np.max(np.abs(dets_dev.z - dets.z), initial=0.0)) if same else float("nan")
+
     bytes_moved = sweep.y.nbytes + sweep.x.nbytes + h.nbytes
     rep = single_path_accuracy(Frontend(cfg, detector, "warp", dev), args.trials, seed=1)
     low = Frontend(RadarConfig(tx_power_dbm=-37.0), backend="warp", device=dev)
@@ -155,6 +175,11 @@ def main() -> int:
         "correlate_total_s": total_s,
         "detect_s": detect_s,
         "sweep_s": total_s + detect_s,
+        "detect_device_s": detect_device_s,
+        "sweep_device_s": sweep_device_s,
+        "device_detections_match": same,
+        "device_detections_max_abs_dz": dz,
+        "leakage_rounds": device_detector.rounds,
         "bytes_moved_launch1": bytes_moved,
         "bandwidth_floor_s_at_3.35TBps": bytes_moved / HBM_BYTES_PER_S,
         "achieved_bandwidth_launch1_GBps": bytes_moved / est_s / 1e9,
@@ -166,6 +191,17 @@ def main() -> int:
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "bench_frontend.json").write_text(json.dumps(out, indent=2) + "\n")
     print(json.dumps({k: v for k, v in out.items() if k != "detections"}, indent=2))
+    rows = [
+        ("correlation launches (device)", device_s),
+        ("correlation incl. copies", total_s),
+        ("detection, numpy (host)", detect_s),
+        ("detection, Warp (device)", detect_device_s),
+        ("sweep, correlation + numpy detection", total_s + detect_s),
+        ("sweep on the device (launches + detection)", sweep_device_s),
+    ]
+    print(f"\n| stage ({dev}, {len(dets)} detections) | ms |\n|---|---|")
+    for name, sec in rows:
+        print(f"| {name} | {sec * 1e3:.3f} |")
     return 0
 
 

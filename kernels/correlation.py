@@ -23,7 +23,7 @@ import warp as wp
 
 from radarmap.kernels.runtime import init_warp
 
-__all__ = ["correlate_warp", "correlation_kernels"]
+__all__ = ["correlate_on_device", "correlate_warp", "correlation_kernels"]
 
 
 @functools.cache
@@ -83,19 +83,17 @@ def _as_vec2(a: np.ndarray, real: type, device: str) -> wp.array:
     return wp.array(view, dtype=vec, device=device, copy=device != "cpu")
 
 
-def correlate_warp(
+def correlate_on_device(
     y: np.ndarray | wp.array,
     x: np.ndarray | wp.array,
     weights: np.ndarray,
     n_fft: int,
     n_bins: int,
     device: str = "cpu",
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(Hhat (B, N), r (B, K))`` of a sweep; ``y``, ``x`` ``(B, M, N)`` complex64/complex128.
-
-    numpy inputs are copied to ``device`` (on the CPU device the arrays are wrapped, not
-    copied, when already contiguous); the results come back as numpy complex arrays.
-    """
+) -> tuple[wp.array, wp.array]:
+    """``(Hhat (B, N), r (B, K))`` of a sweep as ``vec2`` Warp arrays left on ``device``;
+    ``y``, ``x`` ``(B, M, N)`` complex64/complex128 (numpy inputs are copied to ``device``; on
+    the CPU device contiguous arrays are wrapped, not copied)."""
     init_warp()
     double = (
         np.asarray(y[:1, :1, :1]).dtype == np.complex128
@@ -110,18 +108,35 @@ def correlate_warp(
     vec = wp.vec2d if double else wp.vec2f
     h = wp.empty((n_beams, n_sub), dtype=vec, device=device)
     r = wp.empty((n_beams, n_bins), dtype=vec, device=device)
+    w_wp, tw_wp, inv_sum = _tables(
+        tuple(np.asarray(weights, dtype=np.float64)), n_fft, device, double
+    )
+    wp.launch(est_k, dim=(n_beams, n_sub), inputs=[y_wp, x_wp, h], device=device)
+    wp.launch(prof_k, dim=(n_beams, n_bins), inputs=[h, w_wp, tw_wp, inv_sum, r], device=device)
+    return h, r
+
+
+@functools.cache
+def _tables(weights: tuple, n_fft: int, device: str, double: bool) -> tuple:
+    """The window and the twiddles exp(j 2 pi k / n_fft) on ``device`` (made once)."""
+    real = np.float64 if double else np.float32
     w = np.asarray(weights, dtype=real)
     tw = np.exp(2j * np.pi * np.arange(n_fft) / n_fft).astype(
         np.complex128 if double else np.complex64
     )
     w_wp = wp.array(w, dtype=wp.float64 if double else wp.float32, device=device)
-    tw_wp = _as_vec2(tw, real, device)
-    wp.launch(est_k, dim=(n_beams, n_sub), inputs=[y_wp, x_wp, h], device=device)
-    wp.launch(
-        prof_k,
-        dim=(n_beams, n_bins),
-        inputs=[h, w_wp, tw_wp, real(1.0 / np.sum(w)), r],
-        device=device,
-    )
-    cplx = np.complex128 if double else np.complex64
+    return w_wp, _as_vec2(tw, real, device), real(1.0 / np.sum(w))
+
+
+def correlate_warp(
+    y: np.ndarray | wp.array,
+    x: np.ndarray | wp.array,
+    weights: np.ndarray,
+    n_fft: int,
+    n_bins: int,
+    device: str = "cpu",
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`correlate_on_device` with the results back as numpy complex arrays."""
+    h, r = correlate_on_device(y, x, weights, n_fft, n_bins, device)
+    cplx = np.complex128 if h.dtype == wp.vec2d else np.complex64
     return h.numpy().view(cplx)[..., 0], r.numpy().view(cplx)[..., 0]

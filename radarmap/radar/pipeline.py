@@ -19,7 +19,13 @@ __all__ = ["AccuracyReport", "Frontend", "single_path_accuracy", "wall_echo"]
 
 
 class Frontend:
-    """IQ synthesis, correlation (Warp or numpy) and detection with fixed configurations."""
+    """IQ synthesis, correlation (Warp or numpy) and detection with fixed configurations.
+
+    ``detect_on_device``: correlate and detect with the Warp kernels on ``device``
+    (:class:`radarmap.kernels.detection.DeviceDetector`, same detections as ``detector``), with
+    only the detections coming back; the default detects in numpy on the host, which is faster
+    on Warp's single-threaded CPU device.
+    """
 
     def __init__(
         self,
@@ -27,15 +33,35 @@ class Frontend:
         detector: Detector | None = None,
         backend: str = "warp",
         device: str = "cpu",
+        detect_on_device: bool = False,
     ) -> None:
         self.radar = radar or RadarConfig()
         self.detector = detector or Detector(self.radar)
         self.backend = backend
         self.device = device
+        self.detect_on_device = detect_on_device
+        self._device_detector = None
 
     def sense(self, paths: PathSet, rng: np.random.Generator) -> Detections:
         """Detections of one beam sweep over ``paths``."""
         sweep = synthesize_sweep(paths, self.radar, rng)
+        if self.detect_on_device:
+            from radarmap.kernels.correlation import correlate_on_device
+            from radarmap.kernels.detection import DeviceDetector
+
+            if self._device_detector is None:
+                self._device_detector = DeviceDetector(
+                    self.radar, self.detector.config, self.device
+                )
+            h_d, r_d = correlate_on_device(
+                sweep.y,
+                sweep.x,
+                self.radar.window_weights,
+                self.radar.n_fft,
+                self.radar.n_bins,
+                self.device,
+            )
+            return self._device_detector.detect(h_d, r_d)
         h, r = correlate(sweep.y, sweep.x, self.radar, self.backend, self.device)
         return self.detector.detect(h, r)
 
