@@ -32,10 +32,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from benchlib import use_source_tree
 
-from radarmap.filter import GaussianMixture, StepResult
-from radarmap.service.config import ServiceConfig
-from radarmap.service.server import ServiceThread
+use_source_tree()
+from radarmap.filter import GaussianMixture, StepResult  # noqa: E402
+from radarmap.service.config import ServiceConfig  # noqa: E402
+from radarmap.service.server import ServiceThread  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -124,7 +126,7 @@ def _varint(v: int) -> bytes:
     return bytes(out)
 
 
-def _zenoh_load(endpoint, devices, rate, detections, duration, burst, queue) -> None:
+def _zenoh_load(endpoint, devices, rate, detections, duration, burst, queue, part=(0, 1)) -> None:
     """The load generator (a separate process): N simulated UEs over one Zenoh session.
 
     One publisher per UE (its own key), reliable, CongestionControl.BLOCK; payloads
@@ -139,7 +141,8 @@ def _zenoh_load(endpoint, devices, rate, detections, duration, burst, queue) -> 
     from radarmap.service.uesim import make_fleet, pingpong_index
     from radarmap_client.publisher import declare_detections_publisher, zenoh_config
 
-    fleet = make_fleet(load_scenario("corridor"), devices, detections=detections)
+    index, parts = part  # this generator publishes for UEs index, index + parts, ...
+    fleet = make_fleet(load_scenario("corridor"), devices, detections=detections)[index::parts]
     session = zenoh.open(zenoh_config("peer", connect=[endpoint]))
     pubs = [declare_detections_publisher(session, ue.device_id) for ue in fleet]
     prefixes = [_header_prefix(ue.device_id) for ue in fleet]
@@ -147,16 +150,18 @@ def _zenoh_load(endpoint, devices, rate, detections, duration, burst, queue) -> 
     time.sleep(1.0)  # let the routes to the service settle
     queue.put({"ready": True})
     period = 1.0 / rate
-    slot = 0.0 if burst else period / devices
-    total = round(duration * rate) * devices
+    n = len(fleet)
+    slot = 0.0 if burst else period / n
+    shift = 0.0 if burst else period * index / devices
+    total = round(duration * rate) * n
 
     cpu0, t0 = time.process_time(), time.monotonic()
     max_lag = 0.0
     c = 0
     time_ns, monotonic, sleep = time.time_ns, time.monotonic, time.sleep
     while c < total:
-        k, i = divmod(c, devices)
-        due = t0 + k * period + i * slot
+        k, i = divmod(c, n)
+        due = t0 + shift + k * period + i * slot
         now = monotonic()
         if due > now:
             sleep(max(due - now, 0.0005))
@@ -193,34 +198,50 @@ def bench_zenoh(args) -> dict:
         zenoh_publish_maps=not args.no_maps,
         zenoh_map_interval_ms=args.map_interval_ms,
         batch_linger_ms=args.linger_ms,
+        step_threads=args.step_threads,
     )
     with ServiceThread(cfg, _factory(args.backend)) as svc:
         core = svc.core
         ctx = mp.get_context("spawn")
         queue = ctx.Queue()
-        proc = ctx.Process(
-            target=_zenoh_load,
-            args=(
-                endpoint,
-                args.devices,
-                args.rate,
-                args.detections,
-                args.duration,
-                args.burst,
-                queue,
-            ),
-        )
-        proc.start()
-        assert queue.get(timeout=300)["ready"]
+        procs = [
+            ctx.Process(
+                target=_zenoh_load,
+                args=(
+                    endpoint,
+                    args.devices,
+                    args.rate,
+                    args.detections,
+                    args.duration,
+                    args.burst,
+                    queue,
+                    (g, args.generators),
+                ),
+            )
+            for g in range(args.generators)
+        ]
+        for proc in procs:
+            proc.start()
+        for _ in procs:
+            assert queue.get(timeout=300)["ready"]
         cpu0, tc0, w0 = time.process_time(), thread_cpu(), time.monotonic()
         step0 = core.stats.step_seconds
-        load = queue.get(timeout=args.duration + 300)
+        parts = [queue.get(timeout=args.duration + 300) for _ in procs]
+        load = {
+            "published": sum(p["published"] for p in parts),
+            "publish_wall_s": max(p["publish_wall_s"] for p in parts),
+            "max_lag_behind_schedule_ms": max(p["max_lag_behind_schedule_ms"] for p in parts),
+            "generator_cpu_percent": round(sum(p["generator_cpu_percent"] for p in parts), 1),
+            "generators": len(parts),
+        }
+        load["publish_rate"] = round(load["published"] / load["publish_wall_s"], 1)
         deadline = time.monotonic() + args.drain_timeout
         while time.monotonic() < deadline and core.stats.applied < load["published"]:
             time.sleep(0.02)
         wall = time.monotonic() - w0
         cpu, tc1 = time.process_time() - cpu0, thread_cpu()
-        proc.join(30)
+        for proc in procs:
+            proc.join(30)
         s = core.stats
         lat = s.latency.summary()
         return {
@@ -373,6 +394,15 @@ def main() -> int:
         type=float,
         default=ServiceConfig.batch_linger_ms,
         help="the service's batch_linger_ms",
+    )
+    p.add_argument(
+        "--step-threads",
+        type=int,
+        default=ServiceConfig.step_threads,
+        help="the service's step_threads (0: automatic)",
+    )
+    p.add_argument(
+        "--generators", type=int, default=1, help="load generator processes (zenoh mode)"
     )
     p.add_argument("--concurrency", type=int, default=64)
     p.add_argument("--per-message", type=int, default=64)

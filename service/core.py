@@ -79,7 +79,7 @@ def make_stepper_factory(backend: str) -> Callable[[PhdConfig], object]:
         vectorized = importlib.import_module("radarmap.filter.vectorized")
         return vectorized.VectorizedBatchStepper
     if backend == "warp":
-        kernels = importlib.import_module("radarmap.kernels")
+        kernels = importlib.import_module("radarmap.kernels.batch")
         return kernels.WarpBatchStepper
     raise ValueError(f"backend: unknown {backend!r}")
 

@@ -581,12 +581,12 @@ def _online_map_via_service(backend, scans):
         return {dev: c.get_map(dev) for dev in ("bk-a", "bk-b")}
 
 
-@pytest.mark.timeout(120)
-def test_vectorized_backend_gives_the_numpy_map(scans):
-    pytest.importorskip("radarmap.filter.vectorized")
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("backend", ["vectorized", "warp"])
+def test_batched_backends_give_the_numpy_map(scans, backend):
     scans = scans[:120]
     want = _online_map_via_service("numpy", scans)
-    got = _online_map_via_service("vectorized", scans)
+    got = _online_map_via_service(backend, scans)
     for dev in want:
         w, g = want[dev], got[dev]
         assert g.steps == w.steps and g.last_seq == w.last_seq
