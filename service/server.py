@@ -55,6 +55,7 @@ from radarmap_client.v1 import mapping_service_pb2_grpc as pb_grpc
 log = logging.getLogger("radarmap.service")
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["MappingService"].full_name
+SNAPSHOT_SLICE_DEVICES = 64  # devices captured per step-worker job (a step waits for one)
 
 
 class Service:
@@ -225,30 +226,34 @@ class Service:
     async def snapshot_now(self, every: bool = False) -> int:
         """Snapshot the devices that changed since their last snapshot (``every``: all), then
         compact the log; the number of snapshots written. Call on the loop while the step
-        worker runs (captures run on it, between steps)."""
+        worker runs: captures run on it, between steps, ``SNAPSHOT_SLICE_DEVICES`` devices at a
+        time, so that a step waits for at most one slice (each device's capture is consistent;
+        devices need not be captured at the same step, their logs are replayed per device)."""
         core, store = self.core, self.store
         if store is None or core.storage_error is not None:
             return 0
         loop = asyncio.get_running_loop()
         changed = [d for d in core.devices.values() if every or d.filter.steps != d.snapshot_steps]
-        if changed:
+        written = 0
+        for lo in range(0, len(changed), SNAPSHOT_SLICE_DEVICES):
+            part = changed[lo : lo + SNAPSHOT_SLICE_DEVICES]
             snaps = await loop.run_in_executor(
-                core._executor, lambda: [(d, capture_device(d)) for d in changed]
+                core._executor, lambda part=part: [(d, capture_device(d)) for d in part]
             )
-        else:
-            snaps = []
-        written = await loop.run_in_executor(None, self._write_snapshots, snaps)
+            written += await loop.run_in_executor(None, self._write_snapshots, snaps, False)
+        await loop.run_in_executor(None, self._write_snapshots, [], True)
         return written
 
-    def _write_snapshots(self, snaps) -> int:
-        """Executor thread: write snapshots, then compact."""
+    def _write_snapshots(self, snaps, compact: bool = True) -> int:
+        """Executor thread: write snapshots, then (``compact``) compact the log."""
         assert self.store is not None
         written = 0
         for device, snap in snaps:
             if self.store.write_snapshot(snap):
                 device.snapshot_steps = snap.filter.steps
                 written += 1
-        self.store.compact()
+        if compact:
+            self.store.compact()
         return written
 
     async def _snapshot_loop(self) -> None:

@@ -454,3 +454,49 @@ def test_bad_arguments():
         StateStore("/tmp/x", fsync="sometimes")
     with pytest.raises(ValueError, match="shards"):
         StateStore("/tmp/x", shards=0)
+
+
+def test_snapshots_of_many_devices_are_captured_in_slices_and_restore_every_device(
+    tmp_path, scans
+):
+    """More devices than one capture slice (SNAPSHOT_SLICE_DEVICES): every changed device is
+    snapshotted once, the log is compacted, and a restart restores every map as it was."""
+    from radarmap.service.config import ServiceConfig
+    from radarmap.service.server import SNAPSHOT_SLICE_DEVICES, ServiceThread
+    from radarmap_client import RadarmapClient
+
+    n_devices = 2 * SNAPSHOT_SLICE_DEVICES + 5
+    cfg = ServiceConfig(
+        grpc_address="127.0.0.1:0", zenoh_mode="off", state_dir=str(tmp_path), log_level="ERROR"
+    )
+    batches = [
+        make_batch(f"snap-{i:03d}", k + 1, s.ue_xy, s.detections)
+        for i in range(n_devices)
+        for k, s in enumerate(scans[i % 7 : i % 7 + 3])
+    ]
+    svc = ServiceThread(cfg).start()
+    try:
+        with RadarmapClient(svc.target, timeout_s=30) as c:
+            c.stream(batches)
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:  # accepted is not applied: wait for the steps
+                before = {d.device_id: d.steps for d in c.list_devices().devices}
+                if sum(before.values()) == len(batches):
+                    break
+                time.sleep(0.05)
+        loop = svc.service.loop
+        written = asyncio.run_coroutine_threadsafe(svc.service.snapshot_now(), loop).result(60)
+        again = asyncio.run_coroutine_threadsafe(svc.service.snapshot_now(), loop).result(60)
+    finally:
+        svc.stop()
+    assert written == n_devices and again == 0  # nothing changed since
+    assert before == {f"snap-{i:03d}": 3 for i in range(n_devices)}
+    recovery = recover(tmp_path)
+    assert all(d.snapshot is not None and not d.batches for d in recovery.devices)
+    svc = ServiceThread(cfg).start()
+    try:
+        with RadarmapClient(svc.target, timeout_s=30) as c:
+            after = {d.device_id: d.steps for d in c.list_devices().devices}
+    finally:
+        svc.stop()
+    assert after == before
