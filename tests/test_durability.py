@@ -456,9 +456,7 @@ def test_bad_arguments():
         StateStore("/tmp/x", shards=0)
 
 
-def test_snapshots_of_many_devices_are_captured_in_slices_and_restore_every_device(
-    tmp_path, scans
-):
+def test_snapshots_of_many_devices_are_captured_in_slices_and_restore_every_device(tmp_path, scans):
     """More devices than one capture slice (SNAPSHOT_SLICE_DEVICES): every changed device is
     snapshotted once, the log is compacted, and a restart restores every map as it was."""
     from radarmap.service.config import ServiceConfig
