@@ -262,12 +262,29 @@ def assert_same_map(m: types_pb2.DeviceMap, want) -> None:
 # -- SIGKILL at random points --------------------------------------------------------------------
 
 
-def test_sigkill_restarts_lose_no_acknowledged_batch(tmp_path, scans):
+@pytest.fixture
+def serve():
+    """``serve(...)``: a :class:`Proc`; whatever a test leaves running is killed afterwards
+    (a failed assertion must not leave a service behind)."""
+    made: list[Proc] = []
+
+    def make(*args) -> Proc:
+        made.append(Proc(*args))
+        return made[-1]
+
+    yield make
+    for p in made:
+        if p.proc is not None and p.proc.poll() is None:
+            p.proc.kill()
+            p.proc.wait(30)
+
+
+def test_sigkill_restarts_lose_no_acknowledged_batch(tmp_path, scans, serve):
     seed = int(os.environ.get("RADARMAP_CRASH_SEED", random.randrange(1 << 30)))
     print(f"crash test: {RESTARTS} restarts, RADARMAP_CRASH_SEED={seed}")
     rng = random.Random(seed)
     t0 = time.monotonic()
-    svc = Proc(tmp_path, tmp_path / "state", free_port(), free_port())
+    svc = serve(tmp_path, tmp_path / "state", free_port(), free_port())
     svc.start()
     finish = threading.Event()
     grpc_ues = [
@@ -346,9 +363,9 @@ def test_sigkill_restarts_lose_no_acknowledged_batch(tmp_path, scans):
 # -- SIGTERM: final snapshot, restart without replay ---------------------------------------------
 
 
-def test_sigterm_writes_a_final_snapshot_and_restart_restores_it(tmp_path, scans):
+def test_sigterm_writes_a_final_snapshot_and_restart_restores_it(tmp_path, scans, serve):
     state = tmp_path / "state"
-    svc = Proc(tmp_path, state, free_port(), None)
+    svc = serve(tmp_path, state, free_port(), None)
     svc.start()
     with RadarmapClient(svc.target, timeout_s=20) as c:
         for dev in ("term-a", "term-b"):
