@@ -198,6 +198,7 @@ def bench_zenoh(args) -> dict:
         zenoh_publish_maps=not args.no_maps,
         zenoh_map_interval_ms=args.map_interval_ms,
         batch_linger_ms=args.linger_ms,
+        batch_min_devices=args.min_devices,
         step_threads=args.step_threads,
     )
     with ServiceThread(cfg, _factory(args.backend)) as svc:
@@ -394,6 +395,12 @@ def main() -> int:
         type=float,
         default=ServiceConfig.batch_linger_ms,
         help="the service's batch_linger_ms",
+    )
+    p.add_argument(
+        "--min-devices",
+        type=int,
+        default=ServiceConfig.batch_min_devices,
+        help="the service's batch_min_devices",
     )
     p.add_argument(
         "--step-threads",

@@ -49,6 +49,7 @@ class ServiceConfig:
     max_pending_per_device: int = 4096
     max_detections: int = 1024
     batch_linger_ms: float = 2.0
+    batch_min_devices: int = 64  # fewer ready devices: linger batch_linger_ms before a step
     max_batch_devices: int = 4096
     step_threads: int = 0  # 0: min(2, CPUs) for numpy backends, 1 for warp
     shutdown_grace_s: float = 10.0
@@ -80,6 +81,7 @@ class ServiceConfig:
             "max_pending_per_device",
             "max_detections",
             "max_batch_devices",
+            "batch_min_devices",
         ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1")
@@ -133,7 +135,9 @@ _HELP = {
     "history_steps": "per-device landmark history kept for post-processing (steps)",
     "max_pending_per_device": "accepted-but-unapplied batches per device before RESOURCE_EXHAUSTED",
     "max_detections": "maximum detections per batch",
-    "batch_linger_ms": "how long an idle stepper waits for more devices before a step",
+    "batch_linger_ms": "how long the step loop waits for more devices before a step while "
+    "fewer than --batch-min-devices are ready",
+    "batch_min_devices": "with this many devices ready, a step starts without lingering",
     "max_batch_devices": "maximum devices in one stepper call",
     "step_threads": "threads that step the devices of one step in parallel chunks (numpy "
     "releases the GIL in its array operations); 0: min(2, CPUs) for the numpy backends, 1 "

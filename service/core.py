@@ -5,8 +5,10 @@ the asyncio loop thread. Filter steps run on one dedicated worker thread: the lo
 pending batch from every device that has one (up to ``max_batch_devices``), groups them by
 filter config (one stepper per distinct config; with the default config that is ONE
 ``stepper.step`` call for all devices), and hands them to the worker. While a step runs, new
-batches keep arriving and form the next step. When the loop was idle it lingers
-``batch_linger_ms`` before a step so that concurrent producers share it.
+batches keep arriving and form the next step. While fewer than ``batch_min_devices`` devices
+are ready, the loop lingers ``batch_linger_ms`` before a step so that more of them share it: a
+step has a fixed cost (~1 ms on the CPU machine) that only large steps amortise, so a loop that
+stepped every device as soon as it arrived would spend its time on that cost under load.
 
 Map state written by the worker (history, online landmarks, snapshot) is guarded by a
 per-device lock that readers (GetMap, Zenoh queries) take briefly.
@@ -566,7 +568,6 @@ class MappingCore:
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
         linger = self.config.batch_linger_ms / 1000.0
-        idle = True
         assert self._wake is not None
         while True:
             if not self._ready:
@@ -574,16 +575,13 @@ class MappingCore:
                     return
                 self._wake.clear()
                 await self._wake.wait()
-                idle = True
                 continue
             if (
-                idle
-                and linger > 0
+                linger > 0
                 and not self._closing
-                and (len(self._ready) < self.config.max_batch_devices)
+                and len(self._ready) < self.config.batch_min_devices
             ):
                 await asyncio.sleep(linger)
-            idle = False
             work = self._take()
             if not work:
                 continue
