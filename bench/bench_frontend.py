@@ -8,11 +8,16 @@ already on the device (synchronised); ``correlate_total_s`` including the host -
 of ``y`` and ``x`` and the copy back; ``detect_s`` the detector (numpy, host);
 ``sweep_s`` = correlate_total + detect; ``detect_device_s`` the Warp detector
 (:class:`radarmap.kernels.detection.DeviceDetector`) on the correlation output already on the
-device, including its scalar read-backs and bringing the detections back; ``sweep_device_s``
-the two correlation launches plus the device detection (data on the device). Bytes moved by
-launch 1: ``y`` and ``x`` complex64 (2 x 63.9 MB) read plus ``Hhat`` written; the floor at
-3.35 TB/s (H100 SXM HBM3) is reported.
+device, including its read-backs (packed rows + status, one per leakage round);
+``sweep_device_s`` the two correlation launches plus the device detection (data on the
+device). Bytes moved by launch 1: ``y`` and ``x`` complex64 (2 x 63.9 MB) read plus ``Hhat``
+written; the floor at 3.35 TB/s (H100 SXM HBM3) is reported.
 Writes ``DIR/bench_frontend.json``.
+
+``--profile`` adds Warp's CUDA activity timing (:func:`warp.timing_begin`) of one warmed-up
+correlation and one warmed-up device detection: device time per kernel / memcpy / memset name
+(calls, total ms) next to the host wall time of the same call, printed and stored under
+``"profile"`` in the JSON (no activity is recorded on the CPU device).
 
 ``--compare-l1`` instead compares the detector's estimator (parabolic + zoom-DFT range, ML
 beam-pattern angle) with the l1-regularised least-squares estimator of
@@ -28,6 +33,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +41,13 @@ import warp as wp
 from benchlib import use_source_tree
 
 use_source_tree()
-from radarmap.kernels.correlation import _as_vec2, correlate_warp, correlation_kernels  # noqa: E402
+from radarmap.kernels.correlation import (  # noqa: E402
+    _as_vec2,
+    correlate_warp,
+    correlation_kernels,
+    correlation_tables,
+    launch_correlation,
+)
 from radarmap.kernels.detection import DeviceDetector  # noqa: E402
 from radarmap.propagation import PathSet  # noqa: E402
 from radarmap.radar import Frontend, RadarConfig, single_path_accuracy, wall_echo  # noqa: E402
@@ -56,6 +68,32 @@ def _median_time(fn, repeats: int, sync: str | None = None) -> float:
             wp.synchronize_device(sync)
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
+
+
+def profile(name: str, fn: Callable[[], object], device: str) -> dict:
+    """Device time per activity name of one call of ``fn`` (CUDA activity timing) and its host
+    wall time; the table is printed."""
+    wp.synchronize_device(device)
+    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+    t0 = time.perf_counter()
+    fn()
+    wp.synchronize_device(device)
+    wall_s = time.perf_counter() - t0
+    results = wp.timing_end()
+    per_name: dict[str, list[float]] = {}
+    for res in results:
+        per_name.setdefault(res.name, []).append(res.elapsed)
+    rows = sorted(
+        ({"name": k, "calls": len(v), "ms": float(sum(v))} for k, v in per_name.items()),
+        key=lambda row: -row["ms"],
+    )
+    device_ms = float(sum(row["ms"] for row in rows))
+    print(f"\n| {name}: activity | calls | device ms |\n|---|---|---|")
+    for row in rows:
+        print(f"| {row['name']} | {row['calls']} | {row['ms']:.4f} |")
+    print(f"| all device activity | {sum(r['calls'] for r in rows)} | {device_ms:.4f} |")
+    print(f"| host wall time | 1 | {wall_s * 1e3:.4f} |")
+    return {"activities": rows, "device_ms": device_ms, "wall_ms": wall_s * 1e3}
 
 
 def compare_l1(trials: int, out: Path) -> list[dict]:
@@ -95,6 +133,7 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--trials", type=int, default=20, help="single-path accuracy trials")
     ap.add_argument("--compare-l1", action="store_true", help="estimator comparison only")
+    ap.add_argument("--profile", action="store_true", help="CUDA activity timing per kernel")
     args = ap.parse_args()
     wp.config.quiet = True
     wp.init()
@@ -119,34 +158,28 @@ def main() -> int:
         lambda: correlate_warp(sweep.y, sweep.x, cfg.window_weights, cfg.n_fft, cfg.n_bins, dev),
         args.repeats,
     )
-    # Device-resident data: only the two launches.
-    est_k, prof_k = correlation_kernels(False)
+    # Device-resident data: only the two launches, into the device detector's input buffers.
+    device_detector = DeviceDetector(cfg, detector.config, dev)
+    est_k, _ = correlation_kernels(False)
     y_d, x_d = _as_vec2(sweep.y, np.float32, dev), _as_vec2(sweep.x, np.float32, dev)
-    n_b, _, n_sub = y_d.shape
-    h_d = wp.empty((n_b, n_sub), dtype=wp.vec2f, device=dev)
-    r_d = wp.empty((n_b, cfg.n_bins), dtype=wp.vec2f, device=dev)
-    w_d = wp.array(cfg.window_weights.astype(np.float32), dtype=wp.float32, device=dev)
-    tw = np.exp(2j * np.pi * np.arange(cfg.n_fft) / cfg.n_fft).astype(np.complex64)
-    tw_d = _as_vec2(tw, np.float32, dev)
-    inv = np.float32(1.0 / cfg.window_weights.sum())
+    h_d, r_d = device_detector.inputs
+    tables = correlation_tables(tuple(cfg.window_weights), cfg.n_fft, dev, False)
 
     def launches() -> None:
-        wp.launch(est_k, dim=(n_b, n_sub), inputs=[y_d, x_d, h_d], device=dev)
-        wp.launch(prof_k, dim=(n_b, cfg.n_bins), inputs=[h_d, w_d, tw_d, inv, r_d], device=dev)
+        launch_correlation(y_d, x_d, h_d, r_d, tables, dev)
 
     launches()
     wp.synchronize_device(dev)
     device_s = _median_time(launches, max(args.repeats, 20), sync=dev)
 
     def est_only() -> None:
-        wp.launch(est_k, dim=(n_b, n_sub), inputs=[y_d, x_d, h_d], device=dev)
+        wp.launch(est_k, dim=h_d.shape, inputs=[y_d, x_d, h_d], device=dev)
 
     est_s = _median_time(est_only, max(args.repeats, 20), sync=dev)
     detect_s = _median_time(lambda: detector.detect(h, r), args.repeats)
     dets = detector.detect(h, r)
 
     # Device detection on the correlation output left on the device (warm-up compiles).
-    device_detector = DeviceDetector(cfg, detector.config, dev)
     dets_dev = device_detector.detect(h_d, r_d)
     detect_device_s = _median_time(lambda: device_detector.detect(h_d, r_d), args.repeats, dev)
 
@@ -159,6 +192,10 @@ def main() -> int:
         np.array_equal(dets_dev.beam, dets.beam) and np.array_equal(dets_dev.bin, dets.bin)
     )
     dz = float(np.max(np.abs(dets_dev.z - dets.z), initial=0.0)) if same else float("nan")
+    profiles = {}
+    if args.profile:
+        profiles["correlation"] = profile("correlation", launches, dev)
+        profiles["detection"] = profile("detection", lambda: device_detector.detect(h_d, r_d), dev)
 
     bytes_moved = sweep.y.nbytes + sweep.x.nbytes + h.nbytes
     rep = single_path_accuracy(Frontend(cfg, detector, "warp", dev), args.trials, seed=1)
@@ -185,12 +222,15 @@ def main() -> int:
         "achieved_bandwidth_launch1_GBps": bytes_moved / est_s / 1e9,
         "kernel_vs_numpy_rel_err": rel_err,
         "detections": dets.z.tolist(),
+        "profile": profiles,
         "accuracy_documented_snr": rep.to_dict(),
         "accuracy_minus_60dB_tx": rep_low.to_dict(),
     }
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "bench_frontend.json").write_text(json.dumps(out, indent=2) + "\n")
-    print(json.dumps({k: v for k, v in out.items() if k != "detections"}, indent=2))
+    print(
+        json.dumps({k: v for k, v in out.items() if k not in ("detections", "profile")}, indent=2)
+    )
     rows = [
         ("correlation launches (device)", device_s),
         ("correlation incl. copies", total_s),

@@ -5,9 +5,11 @@ Two launches per sweep, float32 (``wp.vec2f`` complex) or float64 (``wp.vec2d``)
 1. ``channel_estimate`` over ``(B, N)`` threads:
    ``Hhat[b, n] = (1/M) sum_m y[b, m, n] conj(x[b, m, n]) / |x[b, m, n]|^2``
    (thread ``(b, n)`` reads ``y[b, :, n]``: consecutive threads read consecutive samples).
-2. ``range_profile`` over ``(B, K)`` threads, a direct DFT restricted to the ``K`` bins in range:
+2. ``range_profile`` over ``(B, K)`` blocks of ``PROFILE_BLOCK`` threads (``wp.launch_tiled``), a
+   direct DFT restricted to the ``K`` bins in range:
    ``r[b, k] = sum_n w_n Hhat[b, n] T[(n k) mod P N] / sum_n w_n`` with the twiddle table
-   ``T[j] = e^{+j 2 pi j / (P N)}`` (exact integer indexing, no phase drift).
+   ``T[j] = e^{+j 2 pi j / (P N)}`` (exact integer indexing, no phase drift); each lane sums a
+   strided slice of the subcarriers, the block adds the lanes with ``wp.tile_sum``.
 
 Cost of a full sweep (B = 180, M = 14, N = 3168, K = 107): launch 1 reads ``y`` and ``x``
 (2 x 63.9 MB complex64) and writes 4.6 MB; launch 2 does ``B K N`` = 61 M complex MACs on
@@ -23,7 +25,17 @@ import warp as wp
 
 from radarmap.kernels.runtime import init_warp
 
-__all__ = ["correlate_on_device", "correlate_warp", "correlation_kernels"]
+__all__ = [
+    "PROFILE_BLOCK",
+    "correlate_on_device",
+    "correlate_warp",
+    "correlation_kernels",
+    "correlation_tables",
+    "launch_correlation",
+]
+
+PROFILE_BLOCK = 128
+"""Threads per ``range_profile`` block (one block per ``(beam, bin)``)."""
 
 
 @functools.cache
@@ -57,21 +69,21 @@ def correlation_kernels(double: bool) -> tuple[wp.Kernel, wp.Kernel]:
         inv_wsum: real,
         r: wp.array2d(dtype=vec),
     ):
-        b, k = wp.tid()
-        n_sub = h.shape[1]
+        """Launch 2, one block per ``(b, k)``: lane ``l`` sums the subcarriers ``l, l + block_dim,
+        ...`` with the twiddle index ``n k mod P N`` computed, then one tile sum per block."""
+        b, k, lane = wp.tid()
         n_fft = twiddle.shape[0]
         acc_re = real(0.0)
         acc_im = real(0.0)
-        idx = wp.int32(0)
-        for n in range(n_sub):
+        for n in range(lane, h.shape[1], wp.block_dim()):
             hv = h[b, n] * w[n]
-            t = twiddle[idx]
+            t = twiddle[(n * k) % n_fft]
             acc_re += hv[0] * t[0] - hv[1] * t[1]
             acc_im += hv[0] * t[1] + hv[1] * t[0]
-            idx += k
-            if idx >= n_fft:
-                idx -= n_fft
-        r[b, k] = vec(acc_re * inv_wsum, acc_im * inv_wsum)
+        sum_re = wp.tile_sum(wp.tile(acc_re))
+        sum_im = wp.tile_sum(wp.tile(acc_im))
+        if lane == 0:
+            r[b, k] = vec(sum_re[0] * inv_wsum, sum_im[0] * inv_wsum)
 
     return channel_estimate, range_profile
 
@@ -83,6 +95,24 @@ def _as_vec2(a: np.ndarray, real: type, device: str) -> wp.array:
     return wp.array(view, dtype=vec, device=device, copy=device != "cpu")
 
 
+def launch_correlation(
+    y: wp.array, x: wp.array, h: wp.array, r: wp.array, tables: tuple, device: str
+) -> None:
+    """Enqueue the two launches of a sweep: ``y``, ``x`` ``(B, M, N)`` into ``h`` ``(B, N)`` and
+    ``r`` ``(B, K)`` (all ``vec2`` arrays of one precision on ``device``); ``tables`` from
+    :func:`correlation_tables`."""
+    est_k, prof_k = correlation_kernels(y.dtype == wp.vec2d)
+    w_wp, tw_wp, inv_sum = tables
+    wp.launch(est_k, dim=h.shape, inputs=[y, x, h], device=device)
+    wp.launch_tiled(
+        prof_k,
+        dim=r.shape,
+        inputs=[h, w_wp, tw_wp, inv_sum, r],
+        block_dim=PROFILE_BLOCK,
+        device=device,
+    )
+
+
 def correlate_on_device(
     y: np.ndarray | wp.array,
     x: np.ndarray | wp.array,
@@ -90,10 +120,12 @@ def correlate_on_device(
     n_fft: int,
     n_bins: int,
     device: str = "cpu",
+    out: tuple[wp.array, wp.array] | None = None,
 ) -> tuple[wp.array, wp.array]:
     """``(Hhat (B, N), r (B, K))`` of a sweep as ``vec2`` Warp arrays left on ``device``;
     ``y``, ``x`` ``(B, M, N)`` complex64/complex128 (numpy inputs are copied to ``device``; on
-    the CPU device contiguous arrays are wrapped, not copied)."""
+    the CPU device contiguous arrays are wrapped, not copied). ``out``: preallocated
+    ``(Hhat, r)`` to write into (e.g. :attr:`radarmap.kernels.detection.DeviceDetector.inputs`)."""
     init_warp()
     double = (
         np.asarray(y[:1, :1, :1]).dtype == np.complex128
@@ -104,21 +136,22 @@ def correlate_on_device(
     y_wp = y if isinstance(y, wp.array) else _as_vec2(y, real, device)
     x_wp = x if isinstance(x, wp.array) else _as_vec2(x, real, device)
     n_beams, _, n_sub = y_wp.shape
-    est_k, prof_k = correlation_kernels(double)
     vec = wp.vec2d if double else wp.vec2f
-    h = wp.empty((n_beams, n_sub), dtype=vec, device=device)
-    r = wp.empty((n_beams, n_bins), dtype=vec, device=device)
-    w_wp, tw_wp, inv_sum = _tables(
-        tuple(np.asarray(weights, dtype=np.float64)), n_fft, device, double
-    )
-    wp.launch(est_k, dim=(n_beams, n_sub), inputs=[y_wp, x_wp, h], device=device)
-    wp.launch(prof_k, dim=(n_beams, n_bins), inputs=[h, w_wp, tw_wp, inv_sum, r], device=device)
+    if out is None:
+        out = (
+            wp.empty((n_beams, n_sub), dtype=vec, device=device),
+            wp.empty((n_beams, n_bins), dtype=vec, device=device),
+        )
+    h, r = out
+    tables = correlation_tables(tuple(np.asarray(weights, dtype=np.float64)), n_fft, device, double)
+    launch_correlation(y_wp, x_wp, h, r, tables, device)
     return h, r
 
 
 @functools.cache
-def _tables(weights: tuple, n_fft: int, device: str, double: bool) -> tuple:
-    """The window and the twiddles exp(j 2 pi k / n_fft) on ``device`` (made once)."""
+def correlation_tables(weights: tuple, n_fft: int, device: str, double: bool) -> tuple:
+    """The window, the twiddles ``exp(j 2 pi k / n_fft)`` and ``1 / sum w`` on ``device`` (made
+    once)."""
     real = np.float64 if double else np.float32
     w = np.asarray(weights, dtype=real)
     tw = np.exp(2j * np.pi * np.arange(n_fft) / n_fft).astype(

@@ -1,9 +1,13 @@
 """Warp kernels of the range-angle detector (the device twin of :mod:`radarmap.radar.detection`).
 
 :class:`DeviceDetector` runs every step of :meth:`radarmap.radar.detection.Detector.detect` on
-the correlation output already on the device; only the final detections (at most
-``max_detections`` rows) and two scalars (the detection count and, per leakage round, a changed
-flag) come back. Steps (numbers of the module docstring of :mod:`radarmap.radar.detection`):
+the correlation output already on the device. Every launch is sized by the known bounds
+(``max_candidates``, ``max_detections``; threads past the device-side counts return at once), so
+the whole sequence up to the first leakage round and the packed rows is enqueued without a host
+synchronisation (replayed as one captured CUDA graph on CUDA, plain launches on the CPU); one
+read-back brings the packed rows and a status row (detection count, changed flag), and only a
+round that changed a decision triggers another round and read-back. Steps (numbers of the
+module docstring of :mod:`radarmap.radar.detection`):
 
 * ``peaks`` (steps 1-2): one thread per cell ``(b, k)``; threshold and 8-neighbour maximum
   (beams wrap), candidates appended through an atomic counter.
@@ -22,8 +26,9 @@ flag) come back. Steps (numbers of the module docstring of :mod:`radarmap.radar.
   (float32 atoms, float64 sums), so ``atoms @ r0 = Ap_d - As coef`` for any basis. The
   sequential greedy is solved exactly by a Jacobi fixed point: every round decides all
   detections in parallel from the previous round's accept set (``leak_basis``: normal equations
-  by Cholesky; ``leak_metric`` + ``leak_argmax``: the best pair atom; ``leak_decide``); after
-  round ``k`` the first ``k`` decisions are final, and the rounds stop when nothing changed.
+  by Cholesky; ``leak_metric``: per block of ``ATOM_CHUNK`` pair atoms the maximum and its
+  first atom by tile reductions, ``leak_argmax``: the same over the blocks; ``leak_decide``);
+  after round ``k`` the first ``k`` decisions are final, and the rounds stop when nothing changed.
 * ``ghosts_pack``: ghost suppression per detection and the packed rows read back.
 
 Covariances (step 6) are evaluated on the host from the read-back SNRs, as in numpy.
@@ -33,6 +38,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -52,6 +58,11 @@ CHUNK = 128
 """Subcarriers per zoom-DFT thread."""
 GROUP = 8
 """Detections per ``leak_project`` thread (atoms read once per group)."""
+ATOM_CHUNK = 1024
+"""Pair atoms per ``leak_metric`` block."""
+METRIC_BLOCK = 256
+"""Threads per ``leak_metric`` block (``leak_argmax``: ``ARGMAX_BLOCK``)."""
+ARGMAX_BLOCK = 64
 N_ELEM = 16
 vec8d = wp.types.vector(length=GROUP, dtype=wp.float64)
 PACK = 7
@@ -489,6 +500,7 @@ def compact(
 @wp.kernel(enable_backward=False)
 def leak_requests(
     det: wp.array2d(dtype=F),
+    n_det: wp.array(dtype=wp.int32),
     bin_m: F,
     step: F,
     n_cols: int,
@@ -498,10 +510,14 @@ def leak_requests(
     req_kappa: wp.array(dtype=F),
 ):
     """*Leakage*: zoom requests ``r_b(kappa_d)`` for all beams, ``kappa_d = range_d / bin_m``,
-    and the symmetric-atom column ``round((phi_d + pi) / step) mod A`` of each detection."""
+    and the symmetric-atom column ``round((phi_d + pi) / step) mod A`` of each detection (rows
+    past ``n_det`` request nothing)."""
     d, b = wp.tid()
-    k = det[d, 0] * bin_m / bin_m
     n_b = req_row.shape[0] // kl.shape[0]
+    if d >= n_det[0]:
+        req_row[d * n_b + b] = -1
+        return
+    k = det[d, 0] * bin_m / bin_m
     req_row[d * n_b + b] = b
     req_kappa[d * n_b + b] = k
     if b == 0:
@@ -515,11 +531,13 @@ def leak_q(
     prof: wp.array(dtype=wp.vec2d),
     sym: wp.array2d(dtype=F),
     col: wp.array(dtype=wp.int32),
-    n_det: int,
+    n_det: wp.array(dtype=wp.int32),
     q: wp.array2d(dtype=wp.vec2d),
 ):
     """``q[d, a] = s_a^T p_d`` (symmetric atom of detection ``a`` against profile ``d``)."""
     d, a = wp.tid()
+    if d >= n_det[0] or a >= n_det[0]:
+        return
     n_b = sym.shape[0]
     c = col[a]
     acc = wp.vec2d(F(0.0), F(0.0))
@@ -534,13 +552,16 @@ def leak_project(
     atoms_t: wp.array2d(dtype=wp.float32),
     sym: wp.array2d(dtype=F),
     col: wp.array(dtype=wp.int32),
-    n_det: int,
+    count: wp.array(dtype=wp.int32),
     ap: wp.array2d(dtype=wp.vec2d),
     asym: wp.array2d(dtype=F),
 ):
     """``Ap[d, p] = atom_p . p_d`` and ``As[d, p] = atom_p . s_d`` for ``GROUP`` detections per
     thread (float32 atoms, float64 sums)."""
     g, p = wp.tid()
+    n_det = count[0]
+    if g * GROUP >= n_det:
+        return
     n_b = atoms_t.shape[0]
     acc_re = vec8d()
     acc_im = vec8d()
@@ -568,25 +589,23 @@ def leak_basis(
     gsym: wp.array2d(dtype=F),
     q: wp.array2d(dtype=wp.vec2d),
     context: F,
-    n_atoms: int,
     nb: wp.array2d(dtype=wp.int32),
     nk: wp.array(dtype=wp.int32),
     chol: wp.array3d(dtype=F),
     coef: wp.array2d(dtype=wp.vec2d),
     ginv: wp.array3d(dtype=F),
     own_metric: wp.array(dtype=F),
-    best_val: wp.array(dtype=F),
-    best_idx: wp.array(dtype=wp.int32),
+    n_det: wp.array(dtype=wp.int32),
     changed: wp.array(dtype=wp.int32),
 ):
     """Leakage round, per detection: the basis ``S`` of accepted stronger detections within
     ``leakage_context_bins``, ``coef = (S^T S)^{-1} S^T p``, ``(S^T S)^{-1}`` and the own
     metric ``|own_r . r0|^2 / own_r . own_r`` (``own_r . r0 = own . p - own^T S coef``)."""
     d = wp.tid()
-    best_val[d] = F(-1.0)
-    best_idx[d] = n_atoms
     if d == 0:
         changed[0] = 0
+    if d >= n_det[0]:
+        return
     k = wp.int32(0)
     for a in range(d):
         if keep[a] != 0 and wp.abs(kl[a] - kl[d]) <= context:
@@ -611,6 +630,15 @@ def leak_basis(
     own_metric[d] = _abs2(op) / wp.max(oo, F(1e-30))
 
 
+@wp.func
+def _block_argmax(val: F, idx: int, none: int) -> tuple[F, int]:
+    """Block-wide ``np.argmax`` of the lanes' ``(val, idx)`` (each lane's first maximum): the
+    largest value and the smallest index reaching it (``none`` where no lane has it)."""
+    best = wp.tile_max(wp.tile(val))[0]
+    first = wp.tile_min(wp.tile(wp.where(val == best, idx, none)))[0]
+    return best, first
+
+
 @wp.kernel(enable_backward=False)
 def leak_metric(
     nb: wp.array2d(dtype=wp.int32),
@@ -620,33 +648,64 @@ def leak_metric(
     ap: wp.array2d(dtype=wp.vec2d),
     asym: wp.array2d(dtype=F),
     norms: wp.array(dtype=F),
-    metric: wp.array2d(dtype=F),
-    best_val: wp.array(dtype=F),
+    n_det: wp.array(dtype=wp.int32),
+    part_val: wp.array2d(dtype=F),
+    part_idx: wp.array2d(dtype=wp.int32),
 ):
-    """Leakage round, per (detection, pair atom): ``|atom . r0|^2 / (|atom|^2 - a_S^T
-    (S^T S)^{-1} a_S)`` with ``atom . r0 = Ap - As coef``; the maximum per detection."""
-    d, p = wp.tid()
+    """Leakage round, one block per (detection, ``ATOM_CHUNK`` pair atoms): ``|atom . r0|^2 /
+    (|atom|^2 - a_S^T (S^T S)^{-1} a_S)`` with ``atom . r0 = Ap - As coef``; the chunk's
+    maximum and its first atom (``_block_argmax``)."""
+    d, c, lane = wp.tid()
+    if d >= n_det[0]:
+        return
     k = nk[d]
-    ar = ap[d, p]
-    proj = F(0.0)
-    for i in range(k):
-        ai = asym[nb[d, i], p]
-        ar -= ai * coef[d, i]
-        for j in range(k):
-            proj += ai * ginv[d, i, j] * asym[nb[d, j], p]
-    m = _abs2(ar) / wp.max(norms[p] - proj, F(1e-30))
-    metric[d, p] = m
-    wp.atomic_max(best_val, d, m)
+    n_atoms = norms.shape[0]
+    lo = c * ATOM_CHUNK
+    best = F(-1.0)
+    best_p = n_atoms
+    for p in range(lo + lane, wp.min(lo + ATOM_CHUNK, n_atoms), wp.block_dim()):
+        ar = ap[d, p]
+        proj = F(0.0)
+        for i in range(k):
+            ai = asym[nb[d, i], p]
+            ar -= ai * coef[d, i]
+            for j in range(k):
+                proj += ai * ginv[d, i, j] * asym[nb[d, j], p]
+        m = _abs2(ar) / wp.max(norms[p] - proj, F(1e-30))
+        if m > best:
+            best = m
+            best_p = p
+    val, idx = _block_argmax(best, best_p, n_atoms)
+    if lane == 0:
+        part_val[d, c] = val
+        part_idx[d, c] = idx
 
 
 @wp.kernel(enable_backward=False)
 def leak_argmax(
-    metric: wp.array2d(dtype=F), best_val: wp.array(dtype=F), best_idx: wp.array(dtype=wp.int32)
+    part_val: wp.array2d(dtype=F),
+    part_idx: wp.array2d(dtype=wp.int32),
+    n_det: wp.array(dtype=wp.int32),
+    n_atoms: int,
+    best_val: wp.array(dtype=F),
+    best_idx: wp.array(dtype=wp.int32),
 ):
-    """Leakage round: ``np.argmax`` (the first atom reaching the maximum)."""
-    d, p = wp.tid()
-    if metric[d, p] == best_val[d]:
-        wp.atomic_min(best_idx, d, p)
+    """Leakage round, one block per detection: ``np.argmax`` over the chunk maxima (the first
+    atom reaching the maximum)."""
+    d, lane = wp.tid()
+    if d >= n_det[0]:
+        return
+    best = F(-1.0)
+    best_p = n_atoms
+    for c in range(lane, part_val.shape[1], wp.block_dim()):
+        v = part_val[d, c]
+        if v > best:
+            best = v
+            best_p = part_idx[d, c]
+    val, idx = _block_argmax(best, best_p, n_atoms)
+    if lane == 0:
+        best_val[d] = val
+        best_idx[d] = idx
 
 
 @wp.kernel(enable_backward=False)
@@ -671,6 +730,7 @@ def leak_decide(
     margins: wp.vec2d,
     chol1: wp.array3d(dtype=F),
     x1: wp.array2d(dtype=wp.vec2d),
+    n_det: wp.array(dtype=wp.int32),
     keep_new: wp.array(dtype=wp.int32),
     changed: wp.array(dtype=wp.int32),
 ):
@@ -678,6 +738,8 @@ def leak_decide(
     beam +-1; dropped when ``metric[best] > leakage_margin * own_metric`` and
     ``|r1|^2 < leakage_peak_fraction |r0|^2`` there (``margins`` = (margin, fraction))."""
     d = wp.tid()
+    if d >= n_det[0]:
+        return
     k = nk[d]
     best = best_idx[d]
     for i in range(k):
@@ -716,7 +778,8 @@ def leak_decide(
 def ghosts_pack(
     det: wp.array2d(dtype=F),
     keep: wp.array(dtype=wp.int32),
-    n_det: int,
+    count: wp.array(dtype=wp.int32),
+    changed: wp.array(dtype=wp.int32),
     ghosts: int,
     bin_m: F,
     noise_var: F,
@@ -724,8 +787,15 @@ def ghosts_pack(
     out: wp.array2d(dtype=F),
 ):
     """Ghost suppression (a stronger detection within ``shadow_angle`` nearer by more than
-    ``shadow_gap``) among the kept detections, and the packed row read back."""
+    ``shadow_gap``) among the kept detections, and the packed row read back; the last row of
+    ``out`` holds the status ``(n_det, changed)`` (the only values the host waits for)."""
     d = wp.tid()
+    n_det = count[0]
+    if d == 0:
+        out[out.shape[0] - 1, 0] = F(n_det)
+        out[out.shape[0] - 1, 1] = F(changed[0])
+    if d >= n_det:
+        return
     rng = det[d, 0] * bin_m
     snr = det[d, 2] / noise_var
     kept = keep[d] != 0
@@ -806,6 +876,7 @@ class DeviceDetector:
         self._k0r = 2.0 * np.pi * radar.array_radius_m / radar.wavelength_m
         self._amp = float(np.sqrt(element_directivity(radar)))
         self._n_atoms = len(atoms)
+        self._n_parts = -(-self._n_atoms // ATOM_CHUNK)
         c_max, d_max = cfg.max_candidates, cfg.max_detections
         z = functools.partial(wp.zeros, device=dev)
         i32 = wp.int32
@@ -830,7 +901,8 @@ class DeviceDetector:
             "q": z((d_max, d_max), dtype=wp.vec2d),
             "ap": z((d_max, self._n_atoms), dtype=wp.vec2d),
             "asym": z((d_max, self._n_atoms), dtype=F),
-            "metric": z((d_max, self._n_atoms), dtype=F),
+            "part_val": z((d_max, self._n_parts), dtype=F),
+            "part_idx": z((d_max, self._n_parts), dtype=i32),
             "nb": z((d_max, d_max), dtype=i32),
             "nk": z(d_max, dtype=i32),
             "chol": z((d_max, d_max + 1, d_max + 1), dtype=F),
@@ -844,22 +916,32 @@ class DeviceDetector:
             "keep0": z(d_max, dtype=i32),
             "keep1": z(d_max, dtype=i32),
             "changed": z(1, dtype=i32),
-            "out": z((d_max, PACK), dtype=F),
+            "out": z((d_max + 1, PACK), dtype=F),
         }
         for name, size in (("r", 3 * c_max), ("a", self._n_fit * c_max), ("l", d_max * n_b)):
             self._b[f"row_{name}"] = z(size, dtype=i32)
             self._b[f"kap_{name}"] = z(size, dtype=F)
             self._b[f"zoom_{name}"] = z(size, dtype=wp.vec2d)
+        self.inputs = (
+            wp.empty((n_b, n_sub), dtype=wp.vec2f, device=dev),
+            wp.empty((n_b, n_k), dtype=wp.vec2f, device=dev),
+        )
+        """Preallocated float32 ``(Hhat, r)`` to correlate into (``correlate_on_device(...,
+        out=inputs)``): detecting on the same arrays replays one captured CUDA graph."""
+        self._cuda = wp.get_device(dev).is_cuda
+        self._host_out = wp.empty(self._b["out"].shape, dtype=F, device="cpu", pinned=self._cuda)
+        self._graphs: dict[tuple, Any] = {}
         self.rounds = 0
         """Jacobi rounds of the last leakage suppression."""
 
-    def _zoom(self, h: wp.array, name: str, n_req: int) -> wp.array:
+    def _zoom(self, h: wp.array, name: str) -> wp.array:
+        """Enqueue the zoom DFTs of the request buffers ``row_<name>`` / ``kap_<name>``."""
         b, ref = self._b, self.reference
         out = b[f"zoom_{name}"]
         out.zero_()
         wp.launch(
             zoom_dft,
-            dim=(n_req, self._n_chunks),
+            dim=(out.shape[0], self._n_chunks),
             inputs=[
                 h,
                 self._t["w"],
@@ -873,16 +955,76 @@ class DeviceDetector:
         )
         return out
 
+    def _replay(self, key: tuple, enqueue: Callable[[], None]) -> None:
+        """Run ``enqueue``: directly on the CPU; on CUDA as a graph captured on first use of
+        ``key`` (after one direct run that loads the modules)."""
+        if not self._cuda:
+            enqueue()
+            return
+        graph = self._graphs.get(key)
+        if graph is None:
+            enqueue()
+            with wp.ScopedCapture(device=self.device) as capture:
+                enqueue()
+            graph = self._graphs[key] = capture.graph
+        wp.capture_launch(graph)
+
+    def _read_out(self) -> np.ndarray:
+        """The packed rows and the status row (``ghosts_pack``) on the host."""
+        if not self._cuda:
+            return self._b["out"].numpy()
+        wp.copy(self._host_out, self._b["out"])
+        wp.synchronize_device(self.device)
+        return self._host_out.numpy()
+
     def detect(self, h: wp.array, r: wp.array) -> Detections:
         """Detections from ``Hhat`` ``(B, N)`` and ``r`` ``(B, K)`` (``vec2f``/``vec2d`` device
         arrays, e.g. from :func:`radarmap.kernels.correlation.correlate_on_device`); the same
-        as ``reference.detect``."""
+        as ``reference.detect``. Every step up to the first leakage round and the packed rows
+        is enqueued at once (a CUDA graph on CUDA); one read-back of the rows and the status;
+        further leakage rounds only while the previous one changed a decision."""
+        radar, cfg = self.radar, self.config
+        ref, leakage = self.reference, cfg.leakage_suppression
+        key = ("front", h.ptr, r.ptr, h.dtype, r.dtype, h.shape, r.shape)
+        self._replay(key, lambda: self._enqueue_front(h, r))
+        rows = self._read_out()
+        n_det = int(rows[-1, 0])
+        self.rounds = int(leakage and n_det > 0)
+        while leakage and rows[-1, 1] != 0 and self.rounds <= n_det:
+            self.rounds += 1
+            parity = (self.rounds - 1) % 2
+            self._replay(("round", parity), functools.partial(self._enqueue_round, parity))
+            rows = self._read_out()
+        if n_det == 0:
+            return _empty()
+        rows = rows[:n_det].copy()
+        snr = rows[:, 2] / radar.profile_noise_var
+        var_d = (C0 / 2) ** 2 * 3.0 / (2 * np.pi**2 * radar.bandwidth_hz**2 * snr)
+        var_a = ref._bw3**2 / (2.56 * 2.0 * snr)
+        cov = np.zeros((n_det, 2, 2))
+        cov[:, 0, 0] = var_d + cfg.range_floor_m**2
+        cov[:, 1, 1] = var_a + cfg.angle_floor_rad**2
+        dets = Detections(
+            rows[:, :2].copy(),
+            cov,
+            snr,
+            rows[:, 3].astype(np.intp),
+            rows[:, 4].astype(np.intp),
+            rows[:, 5].copy(),
+        )
+        return dets.select(rows[:, 6] > 0.5)
+
+    def _enqueue_front(self, h: wp.array, r: wp.array) -> None:
+        """Steps 1-7, the leakage projections, the first leakage round and ``ghosts_pack``
+        (sized by ``max_candidates`` / ``max_detections``; no host synchronisation)."""
         radar, cfg, dev, t, b = self.radar, self.config, self.device, self._t, self._b
         ref = self.reference
         n_b, n_k = r.shape
         c_max = cfg.max_candidates
         thr = radar.profile_noise_var * 10.0 ** (cfg.snr_threshold_db / 10.0)
         b["count"].zero_()
+        b["changed"].zero_()
+        b["keep0"].fill_(1)
         wp.launch(
             peaks,
             dim=(n_b, n_k),
@@ -901,7 +1043,7 @@ class DeviceDetector:
             inputs=[r, b["sel"], b["n_sel"], b["k1"], b["row_r"], b["kap_r"]],
             device=dev,
         )
-        zoom_r = self._zoom(h, "r", 3 * c_max)
+        zoom_r = self._zoom(h, "r")
         wp.launch(
             range_finish,
             dim=c_max,
@@ -918,7 +1060,7 @@ class DeviceDetector:
             ],
             device=dev,
         )
-        zoom_a = self._zoom(h, "a", self._n_fit * c_max)
+        zoom_a = self._zoom(h, "a")
         wp.launch(
             angle_finish,
             dim=c_max,
@@ -986,56 +1128,22 @@ class DeviceDetector:
             ],
             device=dev,
         )
-        n_det = int(b["n_det"].numpy()[0])
-        if n_det == 0:
-            return _empty()
-        keep = self._suppress_leakage(h, n_det)
-        wp.launch(
-            ghosts_pack,
-            dim=n_det,
-            inputs=[
-                b["det"],
-                keep,
-                n_det,
-                int(cfg.ghost_suppression),
-                F(radar.bin_m),
-                F(radar.profile_noise_var),
-                wp.vec2d(cfg.shadow_angle_rad, cfg.shadow_gap_m),
-                b["out"],
-            ],
-            device=dev,
-        )
-        rows = b["out"].numpy()[:n_det]
-        snr = rows[:, 2] / radar.profile_noise_var
-        var_d = (C0 / 2) ** 2 * 3.0 / (2 * np.pi**2 * radar.bandwidth_hz**2 * snr)
-        var_a = ref._bw3**2 / (2.56 * 2.0 * snr)
-        cov = np.zeros((n_det, 2, 2))
-        cov[:, 0, 0] = var_d + cfg.range_floor_m**2
-        cov[:, 1, 1] = var_a + cfg.angle_floor_rad**2
-        dets = Detections(
-            rows[:, :2].copy(),
-            cov,
-            snr,
-            rows[:, 3].astype(np.intp),
-            rows[:, 4].astype(np.intp),
-            rows[:, 5].copy(),
-        )
-        return dets.select(rows[:, 6] > 0.5)
+        if cfg.leakage_suppression:
+            self._enqueue_projections(h)
+            self._enqueue_round(0)
+        else:
+            self._enqueue_pack(b["keep0"])
 
-    def _suppress_leakage(self, h: wp.array, n_det: int) -> wp.array:
-        """*Leakage* by the Jacobi fixed point (module docstring); the final keep flags."""
+    def _enqueue_projections(self, h: wp.array) -> None:
+        """*Leakage*, once per sweep: the profiles ``p_d``, ``q = S^T p`` and ``Ap``, ``As``."""
         cfg, dev, t, b = self.config, self.device, self._t, self._b
-        keep_old, keep_new = b["keep0"], b["keep1"]
-        keep_old.fill_(1)
-        self.rounds = 0
-        if not cfg.leakage_suppression:
-            return keep_old
-        n_b = len(self.reference.beams)
+        d_max = cfg.max_detections
         wp.launch(
             leak_requests,
-            dim=(n_det, n_b),
+            dim=(d_max, len(self.reference.beams)),
             inputs=[
                 b["det"],
+                b["n_det"],
                 F(self.radar.bin_m),
                 F(np.deg2rad(cfg.leakage_grid_deg)),
                 t["sym"].shape[1],
@@ -1046,94 +1154,127 @@ class DeviceDetector:
             ],
             device=dev,
         )
-        prof = self._zoom(h, "l", n_det * n_b)
+        prof = self._zoom(h, "l")
         wp.launch(
-            leak_q, dim=(n_det, n_det), inputs=[prof, t["sym"], b["col"], n_det, b["q"]], device=dev
+            leak_q,
+            dim=(d_max, d_max),
+            inputs=[prof, t["sym"], b["col"], b["n_det"], b["q"]],
+            device=dev,
         )
         wp.launch(
             leak_project,
-            dim=(-(-n_det // GROUP), self._n_atoms),
-            inputs=[prof, t["atoms_t"], t["sym"], b["col"], n_det, b["ap"], b["asym"]],
+            dim=(-(-d_max // GROUP), self._n_atoms),
+            inputs=[prof, t["atoms_t"], t["sym"], b["col"], b["n_det"], b["ap"], b["asym"]],
             device=dev,
         )
-        margins = wp.vec2d(cfg.leakage_margin, cfg.leakage_peak_fraction)
-        for _ in range(n_det + 1):
-            self.rounds += 1
-            wp.launch(
-                leak_basis,
-                dim=n_det,
-                inputs=[
-                    keep_old,
-                    b["kl"],
-                    b["col"],
-                    t["gsym"],
-                    b["q"],
-                    F(cfg.leakage_context_bins),
-                    self._n_atoms,
-                    b["nb"],
-                    b["nk"],
-                    b["chol"],
-                    b["coef"],
-                    b["ginv"],
-                    b["own_metric"],
-                    b["best_val"],
-                    b["best_idx"],
-                    b["changed"],
-                ],
-                device=dev,
-            )
-            wp.launch(
-                leak_metric,
-                dim=(n_det, self._n_atoms),
-                inputs=[
-                    b["nb"],
-                    b["nk"],
-                    b["coef"],
-                    b["ginv"],
-                    b["ap"],
-                    b["asym"],
-                    t["norms"],
-                    b["metric"],
-                    b["best_val"],
-                ],
-                device=dev,
-            )
-            wp.launch(
-                leak_argmax,
-                dim=(n_det, self._n_atoms),
-                inputs=[b["metric"], b["best_val"], b["best_idx"]],
-                device=dev,
-            )
-            wp.launch(
-                leak_decide,
-                dim=n_det,
-                inputs=[
-                    b["det"],
-                    keep_old,
-                    b["nb"],
-                    b["nk"],
-                    b["col"],
-                    t["gsym"],
-                    b["q"],
-                    b["coef"],
-                    b["ap"],
-                    b["asym"],
-                    t["norms"],
-                    t["atoms_t"],
-                    t["sym"],
-                    prof,
-                    b["own_metric"],
-                    b["best_val"],
-                    b["best_idx"],
-                    margins,
-                    b["chol1"],
-                    b["x1"],
-                    keep_new,
-                    b["changed"],
-                ],
-                device=dev,
-            )
-            if int(b["changed"].numpy()[0]) == 0:
-                break
-            keep_old, keep_new = keep_new, keep_old
-        return keep_new
+
+    def _enqueue_round(self, parity: int) -> None:
+        """One Jacobi round of *Leakage* from ``keep<parity>`` into ``keep<1 - parity>``, then
+        ``ghosts_pack`` of the new flags."""
+        cfg, dev, t, b = self.config, self.device, self._t, self._b
+        d_max = cfg.max_detections
+        keep_old, keep_new = b[f"keep{parity}"], b[f"keep{1 - parity}"]
+        wp.launch(
+            leak_basis,
+            dim=d_max,
+            inputs=[
+                keep_old,
+                b["kl"],
+                b["col"],
+                t["gsym"],
+                b["q"],
+                F(cfg.leakage_context_bins),
+                b["nb"],
+                b["nk"],
+                b["chol"],
+                b["coef"],
+                b["ginv"],
+                b["own_metric"],
+                b["n_det"],
+                b["changed"],
+            ],
+            device=dev,
+        )
+        wp.launch_tiled(
+            leak_metric,
+            dim=(d_max, self._n_parts),
+            inputs=[
+                b["nb"],
+                b["nk"],
+                b["coef"],
+                b["ginv"],
+                b["ap"],
+                b["asym"],
+                t["norms"],
+                b["n_det"],
+                b["part_val"],
+                b["part_idx"],
+            ],
+            block_dim=METRIC_BLOCK,
+            device=dev,
+        )
+        wp.launch_tiled(
+            leak_argmax,
+            dim=d_max,
+            inputs=[
+                b["part_val"],
+                b["part_idx"],
+                b["n_det"],
+                self._n_atoms,
+                b["best_val"],
+                b["best_idx"],
+            ],
+            block_dim=ARGMAX_BLOCK,
+            device=dev,
+        )
+        wp.launch(
+            leak_decide,
+            dim=d_max,
+            inputs=[
+                b["det"],
+                keep_old,
+                b["nb"],
+                b["nk"],
+                b["col"],
+                t["gsym"],
+                b["q"],
+                b["coef"],
+                b["ap"],
+                b["asym"],
+                t["norms"],
+                t["atoms_t"],
+                t["sym"],
+                b["zoom_l"],
+                b["own_metric"],
+                b["best_val"],
+                b["best_idx"],
+                wp.vec2d(cfg.leakage_margin, cfg.leakage_peak_fraction),
+                b["chol1"],
+                b["x1"],
+                b["n_det"],
+                keep_new,
+                b["changed"],
+            ],
+            device=dev,
+        )
+        self._enqueue_pack(keep_new)
+
+    def _enqueue_pack(self, keep: wp.array) -> None:
+        """``ghosts_pack`` of the detections with the flags ``keep`` into ``out``."""
+        cfg, radar, b = self.config, self.radar, self._b
+        wp.launch(
+            ghosts_pack,
+            dim=cfg.max_detections,
+            inputs=[
+                b["det"],
+                keep,
+                b["n_det"],
+                b["changed"],
+                int(cfg.ghost_suppression),
+                F(radar.bin_m),
+                F(radar.profile_noise_var),
+                wp.vec2d(cfg.shadow_angle_rad, cfg.shadow_gap_m),
+                b["out"],
+            ],
+            device=self.device,
+        )

@@ -4,7 +4,12 @@ import numpy as np
 import pytest
 import warp as wp
 
-from radarmap.kernels.correlation import correlate_warp
+from radarmap.kernels.correlation import (
+    PROFILE_BLOCK,
+    correlate_warp,
+    correlation_kernels,
+    correlation_tables,
+)
 from radarmap.radar.correlation import correlate_numpy
 
 wp.config.quiet = True
@@ -42,3 +47,30 @@ def test_tone_peaks_at_its_bin():
     _, r = correlate_warp(y, x, np.ones(n), pad * n, 60, "cpu")
     assert np.argmax(np.abs(r[0])) == k0
     assert abs(r[0, k0]) == pytest.approx(1.0, rel=1e-5)
+
+
+@pytest.mark.parametrize(("dtype", "tol"), [(np.float32, 1e-5), (np.float64, 1e-12)])
+@pytest.mark.parametrize("lanes", [False, True], ids=["block1", "cpu-blocks"])
+def test_tiled_range_profile_matches_numpy(monkeypatch, dtype, tol, lanes):
+    """``range_profile`` alone (one block per (beam, bin), lanes summing strided subcarriers,
+    then a tile sum) against the direct numpy DFT on random ``Hhat``; ``cpu-blocks`` runs the
+    CPU device with ``PROFILE_BLOCK`` cooperative lanes, as on CUDA."""
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", lanes)
+    rng = np.random.default_rng(11)
+    n_b, n_sub, pad, n_k = 3, 301, 4, 57  # n_sub not a multiple of the block
+    cplx = np.complex128 if dtype == np.float64 else np.complex64
+    h = (rng.standard_normal((n_b, n_sub)) + 1j * rng.standard_normal((n_b, n_sub))).astype(cplx)
+    w = rng.uniform(0.1, 1.0, n_sub)
+    tables = correlation_tables(tuple(w), pad * n_sub, "cpu", dtype == np.float64)
+    _, prof_k = correlation_kernels(dtype == np.float64)
+    vec = wp.vec2d if dtype == np.float64 else wp.vec2f
+    h_wp = wp.array(h.view(dtype).reshape(n_b, n_sub, 2), dtype=vec, device="cpu")
+    r_wp = wp.zeros((n_b, n_k), dtype=vec, device="cpu")
+    wp.launch_tiled(
+        prof_k, dim=(n_b, n_k), inputs=[h_wp, *tables, r_wp], block_dim=PROFILE_BLOCK, device="cpu"
+    )
+    n, k = np.arange(n_sub), np.arange(n_k)
+    twiddle = np.exp(2j * np.pi * np.outer(n, k) / (pad * n_sub))
+    r_np = (h.astype(np.complex128) * w) @ twiddle / w.sum()
+    r = r_wp.numpy().view(cplx)[..., 0]
+    assert np.max(np.abs(r - r_np)) / np.max(np.abs(r_np)) < tol

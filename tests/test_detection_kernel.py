@@ -15,7 +15,7 @@ import warp as wp
 
 from radarmap.geometry import wrap_angle
 from radarmap.kernels.correlation import correlate_on_device
-from radarmap.kernels.detection import DeviceDetector
+from radarmap.kernels.detection import ARGMAX_BLOCK, ATOM_CHUNK, DeviceDetector, leak_argmax
 from radarmap.propagation.materials import C0
 from radarmap.propagation.tracer import PathSet, trace
 from radarmap.radar import (
@@ -83,7 +83,10 @@ def test_single_echo(d, az):
     assert len(ref) >= 1 and abs(ref.z[0, 0] - d) < 0.1
 
 
-def test_multi_echo_close_pairs_and_leakage():
+@pytest.mark.parametrize("lanes", [False, True], ids=["block1", "cpu-blocks"])
+def test_multi_echo_close_pairs_and_leakage(monkeypatch, lanes):
+    # cpu-blocks: the tiled leakage kernels and range profile with cooperative lanes, as on CUDA
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", lanes)
     g = abs(wall_echo(2.2, 0.0).gain[0])
     up, down = np.pi / 2, -np.pi / 2
     paths = PathSet.concat(
@@ -155,3 +158,35 @@ def test_frontend_detects_on_device():
     ref = host.sense(paths, np.random.default_rng(4))
     assert len(ref) == 2
     assert_same(ref, dev.sense(paths, np.random.default_rng(4)))
+
+
+@pytest.mark.parametrize("lanes", [False, True], ids=["block1", "cpu-blocks"])
+def test_leak_argmax_takes_the_first_maximum(monkeypatch, lanes):
+    """The two-stage ``np.argmax`` of a leakage round (chunk maxima of ``leak_metric``, then
+    ``leak_argmax``): ties go to the smallest atom index, rows past ``n_det`` are left alone;
+    ``cpu-blocks`` runs ``ARGMAX_BLOCK`` cooperative lanes on the CPU device, as on CUDA."""
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", lanes)
+    rng = np.random.default_rng(5)
+    n_d, n_parts, n_atoms = 4, 150, 150 * ATOM_CHUNK
+    val = rng.integers(0, 6, (n_d, n_parts)).astype(np.float64)  # many ties
+    idx = np.arange(n_parts)[None, :] * ATOM_CHUNK + rng.integers(0, ATOM_CHUNK, (n_d, n_parts))
+    best_val = wp.full(n_d, -7.0, dtype=wp.float64, device="cpu")
+    best_idx = wp.full(n_d, -7, dtype=wp.int32, device="cpu")
+    wp.launch_tiled(
+        leak_argmax,
+        dim=n_d,
+        inputs=[
+            wp.array(val, dtype=wp.float64, device="cpu"),
+            wp.array(idx, dtype=wp.int32, device="cpu"),
+            wp.array([n_d - 1], dtype=wp.int32, device="cpu"),
+            n_atoms,
+            best_val,
+            best_idx,
+        ],
+        block_dim=ARGMAX_BLOCK,
+        device="cpu",
+    )
+    first = np.argmax(val, axis=1)
+    np.testing.assert_array_equal(best_val.numpy()[:-1], val.max(axis=1)[:-1])
+    np.testing.assert_array_equal(best_idx.numpy()[:-1], idx[np.arange(n_d), first][:-1])
+    assert best_val.numpy()[-1] == -7.0 and best_idx.numpy()[-1] == -7

@@ -23,7 +23,9 @@ class Frontend:
 
     ``detect_on_device``: correlate and detect with the Warp kernels on ``device``
     (:class:`radarmap.kernels.detection.DeviceDetector`, same detections as ``detector``), with
-    only the detections coming back; the default detects in numpy on the host, which is faster
+    only the detections coming back (float32 sweeps are correlated into the detector's
+    preallocated :attr:`~radarmap.kernels.detection.DeviceDetector.inputs`, so every sweep
+    replays one captured CUDA graph); the default detects in numpy on the host, which is faster
     on Warp's single-threaded CPU device.
     """
 
@@ -60,6 +62,7 @@ class Frontend:
                 self.radar.n_fft,
                 self.radar.n_bins,
                 self.device,
+                out=self._device_detector.inputs if sweep.y.dtype == np.complex64 else None,
             )
             return self._device_detector.detect(h_d, r_d)
         h, r = correlate(sweep.y, sweep.x, self.radar, self.backend, self.device)
