@@ -343,6 +343,9 @@ def bench_grpc(args) -> dict:
         log_level="WARNING",
         backend="numpy" if args.backend == "null" else args.backend,
         max_pending_per_device=10**9,
+        batch_linger_ms=args.linger_ms,
+        batch_min_devices=args.min_devices,
+        step_threads=args.step_threads,
     )
     with ServiceThread(cfg, _factory(args.backend)) as svc:
         queue = mp.get_context("spawn").Queue()
@@ -406,7 +409,7 @@ def main() -> int:
         "--step-threads",
         type=int,
         default=ServiceConfig.step_threads,
-        help="the service's step_threads (0: automatic)",
+        help="the service's step_threads",
     )
     p.add_argument(
         "--generators", type=int, default=1, help="load generator processes (zenoh mode)"

@@ -51,7 +51,7 @@ class ServiceConfig:
     batch_linger_ms: float = 2.0
     batch_min_devices: int = 64  # fewer ready devices: linger batch_linger_ms before a step
     max_batch_devices: int = 4096
-    step_threads: int = 0  # 0: min(2, CPUs) for numpy backends, 1 for warp
+    step_threads: int = 1  # >1: large steps in parallel chunks (numpy backends)
     shutdown_grace_s: float = 10.0
     log_level: str = "INFO"
     log_json: bool = True
@@ -82,6 +82,7 @@ class ServiceConfig:
             "max_detections",
             "max_batch_devices",
             "batch_min_devices",
+            "step_threads",
         ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1")
@@ -89,8 +90,6 @@ class ServiceConfig:
             raise ValueError("zenoh_map_interval_ms: must be >= 0")
         if not self.batch_linger_ms >= 0:
             raise ValueError("batch_linger_ms: must be >= 0")
-        if self.step_threads < 0:
-            raise ValueError("step_threads: must be >= 0 (0: automatic)")
         if not self.shutdown_grace_s >= 0:
             raise ValueError("shutdown_grace_s: must be >= 0")
         if self.fsync not in FSYNC_POLICIES:
@@ -107,13 +106,6 @@ class ServiceConfig:
         if self.tls_client_ca is not None and self.tls_cert is None:
             raise ValueError("tls_client_ca: needs tls_cert and tls_key (mutual TLS)")
         return self
-
-    @property
-    def resolved_step_threads(self) -> int:
-        """:attr:`step_threads` with 0 resolved for this machine and backend."""
-        if self.step_threads:
-            return self.step_threads
-        return 1 if self.backend == "warp" else max(1, min(2, os.cpu_count() or 1))
 
 
 _HELP = {
@@ -139,9 +131,9 @@ _HELP = {
     "fewer than --batch-min-devices are ready",
     "batch_min_devices": "with this many devices ready, a step starts without lingering",
     "max_batch_devices": "maximum devices in one stepper call",
-    "step_threads": "threads that step the devices of one step in parallel chunks (numpy "
-    "releases the GIL in its array operations); 0: min(2, CPUs) for the numpy backends, 1 "
-    "for warp",
+    "step_threads": "threads that step the devices of one large step in parallel chunks "
+    "(numpy releases the GIL inside its array operations; on the 2-core CPU machine 2 threads "
+    "measured slower than 1: the Python parts contend for the GIL)",
     "shutdown_grace_s": "on SIGTERM: grace period for in-flight RPCs",
     "log_level": "log level (DEBUG, INFO, WARNING, ...)",
     "log_json": "structured JSON logs on stderr (false: plain text)",

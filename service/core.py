@@ -362,7 +362,7 @@ class MappingCore:
         self._task: asyncio.Task | None = None
         self._closing = False
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="radarmap-step")
-        self._step_threads = config.resolved_step_threads
+        self._step_threads = config.step_threads
         # chunks 1.. of a step; chunk 0 runs on the step worker itself
         self._chunk_pool = ThreadPoolExecutor(
             max(1, self._step_threads - 1), thread_name_prefix="radarmap-chunk"
