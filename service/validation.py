@@ -61,14 +61,15 @@ def _finite(value: float, path: str) -> float:
 
 def check_spd(m: types_pb2.Matrix2, path: str) -> np.ndarray:
     """A finite, symmetric, positive definite 2x2 matrix as an array."""
-    a = np.array([[m.m00, m.m01], [m.m10, m.m11]], dtype=np.float64)
-    if not np.isfinite(a).all():
+    m00, m01, m10, m11 = float(m.m00), float(m.m01), float(m.m10), float(m.m11)
+    if not all(math.isfinite(v) for v in (m00, m01, m10, m11)):
         raise ValidationError(path, "entries must be finite")
-    if abs(a[0, 1] - a[1, 0]) > 1e-9 * max(1.0, abs(a[0, 1]), abs(a[1, 0])):
+    # Python floats: overflow of extreme entries gives inf/nan quietly, and fails the tests
+    if abs(m01 - m10) > 1e-9 * max(1.0, abs(m01), abs(m10)):
         raise ValidationError(path, "must be symmetric (m01 == m10)")
-    if not (a[0, 0] > 0.0 and a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0] > 0.0):
+    if not (m00 > 0.0 and m00 * m11 - m01 * m10 > 0.0):
         raise ValidationError(path, "must be positive definite")
-    return a
+    return np.array([[m00, m01], [m10, m11]], dtype=np.float64)
 
 
 def _detections_array(dets, path: str) -> np.ndarray:
@@ -90,7 +91,9 @@ def _check_detections(z: np.ndarray, path: str) -> None:
     """Vectorised checks of (M, 2) detections: finite, range > 0 (the first bad one named)."""
     # fast screen: a finite sum means every entry is finite (NaN and inf propagate; an
     # overflowing sum of finite values only takes the exact path below)
-    if math.isfinite(z.sum()) and z[:, 0].min() > 0.0:
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = z.sum()
+    if math.isfinite(total) and z[:, 0].min() > 0.0:
         return
     ok = z[:, 0] > 0.0
     finite = np.isfinite(z)
