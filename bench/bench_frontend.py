@@ -17,7 +17,10 @@ Writes ``DIR/bench_frontend.json``.
 ``--profile`` adds Warp's CUDA activity timing (:func:`warp.timing_begin`) of one warmed-up
 correlation and one warmed-up device detection: device time per kernel / memcpy / memset name
 (calls, total ms) next to the host wall time of the same call, printed and stored under
-``"profile"`` in the JSON (no activity is recorded on the CPU device).
+``"profile"`` in the JSON (no activity is recorded on the CPU device). The detection is
+profiled twice: as replayed (one CUDA graph, not itemised) and as plain launches
+(``DeviceDetector.use_graph = False``, ``"detection_kernels"``: device ms per kernel); the
+range-profile launch is timed per ``PROFILE_VARIANTS`` layout (``"range_profile_variants"``).
 
 ``--compare-l1`` instead compares the detector's estimator (parabolic + zoom-DFT range, ML
 beam-pattern angle) with the l1-regularised least-squares estimator of
@@ -47,6 +50,7 @@ from radarmap.kernels.correlation import (  # noqa: E402
     correlation_kernels,
     correlation_tables,
     launch_correlation,
+    launch_range_profile,
 )
 from radarmap.kernels.detection import DeviceDetector  # noqa: E402
 from radarmap.propagation import PathSet  # noqa: E402
@@ -94,6 +98,26 @@ def profile(name: str, fn: Callable[[], object], device: str) -> dict:
     print(f"| all device activity | {sum(r['calls'] for r in rows)} | {device_ms:.4f} |")
     print(f"| host wall time | 1 | {wall_s * 1e3:.4f} |")
     return {"activities": rows, "device_ms": device_ms, "wall_ms": wall_s * 1e3}
+
+
+PROFILE_VARIANTS = ((1, 128), (4, 128), (8, 64), (8, 128), (16, 128), (16, 256))
+"""``(bins per block, threads per block)`` of the range-profile table of ``--profile``."""
+
+
+def tune_range_profile(h: wp.array, r: wp.array, tables: tuple, device: str) -> list[dict]:
+    """Median device time of the range-profile launch per ``PROFILE_VARIANTS`` entry (printed)."""
+    rows = []
+    print("\n| range profile: bins per block | threads | ms |\n|---|---|---|")
+    for bins, block in PROFILE_VARIANTS:
+
+        def run(bins: int = bins, block: int = block) -> None:
+            launch_range_profile(h, r, tables, device, bins, block)
+
+        run()
+        sec = _median_time(run, 20, sync=device)
+        rows.append({"bins": bins, "block_dim": block, "ms": sec * 1e3})
+        print(f"| {bins} | {block} | {sec * 1e3:.4f} |")
+    return rows
 
 
 def compare_l1(trials: int, out: Path) -> list[dict]:
@@ -196,6 +220,12 @@ def main() -> int:
     if args.profile:
         profiles["correlation"] = profile("correlation", launches, dev)
         profiles["detection"] = profile("detection", lambda: device_detector.detect(h_d, r_d), dev)
+        device_detector.use_graph = False
+        profiles["detection_kernels"] = profile(
+            "detection, no graph", lambda: device_detector.detect(h_d, r_d), dev
+        )
+        device_detector.use_graph = True
+        profiles["range_profile_variants"] = tune_range_profile(h_d, r_d, tables, dev)
 
     bytes_moved = sweep.y.nbytes + sweep.x.nbytes + h.nbytes
     rep = single_path_accuracy(Frontend(cfg, detector, "warp", dev), args.trials, seed=1)

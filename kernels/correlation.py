@@ -5,11 +5,12 @@ Two launches per sweep, float32 (``wp.vec2f`` complex) or float64 (``wp.vec2d``)
 1. ``channel_estimate`` over ``(B, N)`` threads:
    ``Hhat[b, n] = (1/M) sum_m y[b, m, n] conj(x[b, m, n]) / |x[b, m, n]|^2``
    (thread ``(b, n)`` reads ``y[b, :, n]``: consecutive threads read consecutive samples).
-2. ``range_profile`` over ``(B, K)`` blocks of ``PROFILE_BLOCK`` threads (``wp.launch_tiled``), a
-   direct DFT restricted to the ``K`` bins in range:
+2. ``range_profile`` over ``(B, K / PROFILE_BINS)`` blocks of ``PROFILE_BLOCK`` threads
+   (``wp.launch_tiled``), a direct DFT restricted to the ``K`` bins in range:
    ``r[b, k] = sum_n w_n Hhat[b, n] T[(n k) mod P N] / sum_n w_n`` with the twiddle table
-   ``T[j] = e^{+j 2 pi j / (P N)}`` (exact integer indexing, no phase drift); each lane sums a
-   strided slice of the subcarriers, the block adds the lanes with ``wp.tile_sum``.
+   ``T[j] = e^{+j 2 pi j / (P N)}``; each lane sums a strided slice of the subcarriers for the
+   block's ``PROFILE_BINS`` bins (exact table twiddle at the first bin, rotation by ``T[n]``
+   to the next ones), the block adds the lanes with ``wp.tile_sum``.
 
 Cost of a full sweep (B = 180, M = 14, N = 3168, K = 107): launch 1 reads ``y`` and ``x``
 (2 x 63.9 MB complex64) and writes 4.6 MB; launch 2 does ``B K N`` = 61 M complex MACs on
@@ -26,21 +27,26 @@ import warp as wp
 from radarmap.kernels.runtime import init_warp
 
 __all__ = [
+    "PROFILE_BINS",
     "PROFILE_BLOCK",
     "correlate_on_device",
     "correlate_warp",
     "correlation_kernels",
     "correlation_tables",
     "launch_correlation",
+    "launch_range_profile",
 ]
 
 PROFILE_BLOCK = 128
-"""Threads per ``range_profile`` block (one block per ``(beam, bin)``)."""
+"""Threads per ``range_profile`` block."""
+PROFILE_BINS = 8
+"""Range bins per ``range_profile`` block (one block per beam and ``PROFILE_BINS`` bins)."""
 
 
 @functools.cache
-def correlation_kernels(double: bool) -> tuple[wp.Kernel, wp.Kernel]:
-    """The two kernels for float64 (``double``) or float32 complex ``vec2`` data."""
+def correlation_kernels(double: bool, bins: int = PROFILE_BINS) -> tuple[wp.Kernel, wp.Kernel]:
+    """The two kernels for float64 (``double``) or float32 complex ``vec2`` data, the range
+    profile with ``bins`` bins per block."""
     vec = wp.vec2d if double else wp.vec2f
     real = wp.float64 if double else wp.float32
 
@@ -61,6 +67,8 @@ def correlation_kernels(double: bool) -> tuple[wp.Kernel, wp.Kernel]:
         scale = real(1.0) / real(m_count)
         h[b, n] = vec(acc_re * scale, acc_im * scale)
 
+    accv = wp.types.vector(length=bins, dtype=real)
+
     @wp.kernel(enable_backward=False, module="unique")
     def range_profile(
         h: wp.array2d(dtype=vec),
@@ -69,21 +77,27 @@ def correlation_kernels(double: bool) -> tuple[wp.Kernel, wp.Kernel]:
         inv_wsum: real,
         r: wp.array2d(dtype=vec),
     ):
-        """Launch 2, one block per ``(b, k)``: lane ``l`` sums the subcarriers ``l, l + block_dim,
-        ...`` with the twiddle index ``n k mod P N`` computed, then one tile sum per block."""
-        b, k, lane = wp.tid()
+        """Launch 2, one block per ``(b, bins k0 .. k0 + bins - 1)``: lane ``l`` sums the
+        subcarriers ``l, l + block_dim, ...``, each loaded once for all the block's bins, with
+        the twiddles ``T[n k0 mod P N] T[n]^i`` (rotation recurrence, error ``~bins * eps``);
+        then one tile sum of the bin vectors per block."""
+        b, g, lane = wp.tid()
         n_fft = twiddle.shape[0]
-        acc_re = real(0.0)
-        acc_im = real(0.0)
+        k0 = g * bins
+        acc_re = accv(real(0.0))
+        acc_im = accv(real(0.0))
         for n in range(lane, h.shape[1], wp.block_dim()):
             hv = h[b, n] * w[n]
-            t = twiddle[(n * k) % n_fft]
-            acc_re += hv[0] * t[0] - hv[1] * t[1]
-            acc_im += hv[0] * t[1] + hv[1] * t[0]
-        sum_re = wp.tile_sum(wp.tile(acc_re))
-        sum_im = wp.tile_sum(wp.tile(acc_im))
-        if lane == 0:
-            r[b, k] = vec(sum_re[0] * inv_wsum, sum_im[0] * inv_wsum)
+            t = twiddle[(n * k0) % n_fft]
+            step = twiddle[n]
+            for i in range(bins):
+                acc_re[i] += hv[0] * t[0] - hv[1] * t[1]
+                acc_im[i] += hv[0] * t[1] + hv[1] * t[0]
+                t = vec(t[0] * step[0] - t[1] * step[1], t[0] * step[1] + t[1] * step[0])
+        sum_re = wp.tile_sum(wp.tile(acc_re, preserve_type=True))[0]
+        sum_im = wp.tile_sum(wp.tile(acc_im, preserve_type=True))[0]
+        for i in range(lane, wp.min(bins, r.shape[1] - k0), wp.block_dim()):
+            r[b, k0 + i] = vec(sum_re[i] * inv_wsum, sum_im[i] * inv_wsum)
 
     return channel_estimate, range_profile
 
@@ -95,22 +109,35 @@ def _as_vec2(a: np.ndarray, real: type, device: str) -> wp.array:
     return wp.array(view, dtype=vec, device=device, copy=device != "cpu")
 
 
+def launch_range_profile(
+    h: wp.array,
+    r: wp.array,
+    tables: tuple,
+    device: str,
+    bins: int = PROFILE_BINS,
+    block_dim: int = PROFILE_BLOCK,
+) -> None:
+    """Enqueue launch 2: ``h`` ``(B, N)`` into ``r`` ``(B, K)`` with ``bins`` bins and
+    ``block_dim`` threads per block."""
+    _, prof_k = correlation_kernels(h.dtype == wp.vec2d, bins)
+    wp.launch_tiled(
+        prof_k,
+        dim=(r.shape[0], -(-r.shape[1] // bins)),
+        inputs=[h, *tables, r],
+        block_dim=block_dim,
+        device=device,
+    )
+
+
 def launch_correlation(
     y: wp.array, x: wp.array, h: wp.array, r: wp.array, tables: tuple, device: str
 ) -> None:
     """Enqueue the two launches of a sweep: ``y``, ``x`` ``(B, M, N)`` into ``h`` ``(B, N)`` and
     ``r`` ``(B, K)`` (all ``vec2`` arrays of one precision on ``device``); ``tables`` from
     :func:`correlation_tables`."""
-    est_k, prof_k = correlation_kernels(y.dtype == wp.vec2d)
-    w_wp, tw_wp, inv_sum = tables
+    est_k, _ = correlation_kernels(y.dtype == wp.vec2d)
     wp.launch(est_k, dim=h.shape, inputs=[y, x, h], device=device)
-    wp.launch_tiled(
-        prof_k,
-        dim=r.shape,
-        inputs=[h, w_wp, tw_wp, inv_sum, r],
-        block_dim=PROFILE_BLOCK,
-        device=device,
-    )
+    launch_range_profile(h, r, tables, device)
 
 
 def correlate_on_device(

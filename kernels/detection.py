@@ -17,13 +17,16 @@ module docstring of :mod:`radarmap.radar.detection`):
   / sum_n w_n`` (range refinement, angle fit, leakage profiles) as ``(request, chunk)`` threads:
   exact phase at the chunk start, rotation recurrence inside (error ``~chunk * eps``), partial
   sums added atomically.
-* ``range_requests`` / ``range_finish`` (step 4) and ``angle_finish`` (step 5, with the two-way
-  patterns ``|f_{b+j}^H a(phi_b + g)|^2`` tabulated once) per candidate.
-* ``mask_accept`` (steps 3 and 7) per candidate, ``compact`` the first ``max_detections`` kept.
+* ``range_requests`` / ``range_finish`` (step 4) per candidate and ``angle_finish`` (step 5,
+  with the two-way patterns ``|f_{b+j}^H a(phi_b + g)|^2`` tabulated once) one block per
+  candidate, lanes over the angle grid.
+* ``mask_accept`` (steps 3 and 7) one block per candidate, lanes over the stronger candidates;
+  ``compact`` the first ``max_detections`` kept.
 * Leakage (*Leakage*): the greedy test of detection ``d`` needs, for its basis ``S`` of the
   symmetric atoms of accepted stronger detections nearby, ``atoms @ r0`` with
   ``r0 = p_d - S coef``. ``leak_project`` computes ``atoms @ p_d`` and ``atoms @ s_a`` once
-  (float32 atoms, float64 sums), so ``atoms @ r0 = Ap_d - As coef`` for any basis. The
+  (float32 atoms, float64 sums; ``leak_group`` packs the profiles and own atoms of ``GROUP``
+  detections per beam first), so ``atoms @ r0 = Ap_d - As coef`` for any basis. The
   sequential greedy is solved exactly by a Jacobi fixed point: every round decides all
   detections in parallel from the previous round's accept set (``leak_basis``: normal equations
   by Cholesky; ``leak_metric``: per block of ``ATOM_CHUNK`` pair atoms the maximum and its
@@ -63,8 +66,11 @@ ATOM_CHUNK = 1024
 METRIC_BLOCK = 256
 """Threads per ``leak_metric`` block (``leak_argmax``: ``ARGMAX_BLOCK``)."""
 ARGMAX_BLOCK = 64
+CANDIDATE_BLOCK = 64
+"""Threads per ``angle_finish`` / ``mask_accept`` block (one block per candidate)."""
 N_ELEM = 16
 vec8d = wp.types.vector(length=GROUP, dtype=wp.float64)
+mat3g = wp.types.matrix(shape=(3, GROUP), dtype=wp.float64)
 PACK = 7
 """Packed row: range, azimuth, power, beam, bin, fit, kept."""
 PI = wp.constant(wp.float64(math.pi))
@@ -336,6 +342,15 @@ def range_finish(
 
 
 @wp.func
+def _block_argmax(val: F, idx: int, none: int) -> tuple[F, int]:
+    """Block-wide ``np.argmax`` of the lanes' ``(val, idx)`` (each lane's first maximum): the
+    largest value and the smallest index reaching it (``none`` where no lane has it)."""
+    best = wp.tile_max(wp.tile(val))[0]
+    first = wp.tile_min(wp.tile(wp.where(val == best, idx, none)))[0]
+    return best, first
+
+
+@wp.func
 def _fit_metric(
     gtab: wp.array3d(dtype=F),
     sg2: wp.array2d(dtype=F),
@@ -370,43 +385,51 @@ def angle_finish(
     steer: wp.array2d(dtype=wp.vec2d),
     own: wp.array(dtype=F),
 ):
-    """Step 5: ML azimuth (grid argmax, then parabolic), fit ``rho``; the steering vector
-    ``a(phi)`` and ``|f_b^H a(phi)|^4`` for step 3."""
-    i = wp.tid()
+    """Step 5, one block per candidate: ML azimuth (grid argmax over the lanes'
+    ``_fit_metric``, then parabolic), fit ``rho``; the steering vector ``a(phi)`` (one element
+    per lane) and ``|f_b^H a(phi)|^4`` for step 3."""
+    i, lane = wp.tid()
     if i >= n_sel[0]:
         return
     b = sel[i, 0]
     n_fit = gtab.shape[1]
     n_g = grid.shape[0]
     base = n_fit * i
-    best = wp.int32(0)
-    best_m = _fit_metric(gtab, sg2, zoom, b, base, n_fit, 0)
-    for g in range(1, n_g):
+    best_m = F(-1.0)
+    best = n_g
+    for g in range(lane, n_g, wp.block_dim()):
         m = _fit_metric(gtab, sg2, zoom, b, base, n_fit, g)
         if m > best_m:
             best_m = m
             best = g
+    best_m, best = _block_argmax(best_m, best, n_g)
     gi = wp.clamp(best, 1, n_g - 2)
     tiny = F(1e-300)
     lm = wp.log(_fit_metric(gtab, sg2, zoom, b, base, n_fit, gi - 1) + tiny)
     m0 = _fit_metric(gtab, sg2, zoom, b, base, n_fit, gi)
     lp = wp.log(_fit_metric(gtab, sg2, zoom, b, base, n_fit, gi + 1) + tiny)
     off = (grid[1] - grid[0]) * _parabolic(lm, wp.log(m0 + tiny), lp)
-    energy = F(0.0)
-    for j in range(n_fit):
-        energy += _abs2(zoom[base + j])
-    rho[i] = m0 / wp.max(energy, tiny)
     ph = _wrap(beams[b] + grid[gi] + off)
-    phi[i] = ph
-    acc = wp.vec2d(F(0.0), F(0.0))
-    for e in range(phik.shape[0]):
+    acc_re = F(0.0)
+    acc_im = F(0.0)
+    for e in range(lane, phik.shape[0], wp.block_dim()):
         arg = k0r * wp.cos(ph - phik[e])
         a = wp.vec2d(amp * wp.cos(arg), amp * wp.sin(arg))
         steer[i, e] = a
         fe = f[b, e]
-        acc += _cmul(wp.vec2d(fe[0], -fe[1]), a)
-    g2 = _abs2(acc)
-    own[i] = g2 * g2
+        prod = _cmul(wp.vec2d(fe[0], -fe[1]), a)
+        acc_re += prod[0]
+        acc_im += prod[1]
+    g_re = wp.tile_sum(wp.tile(acc_re))[0]
+    g_im = wp.tile_sum(wp.tile(acc_im))[0]
+    if lane == 0:
+        energy = F(0.0)
+        for j in range(n_fit):
+            energy += _abs2(zoom[base + j])
+        rho[i] = m0 / wp.max(energy, tiny)
+        phi[i] = ph
+        g2 = g_re * g_re + g_im * g_im
+        own[i] = g2 * g2
 
 
 @wp.kernel(enable_backward=False)
@@ -427,18 +450,19 @@ def mask_accept(
     limits: wp.vec3d,
     accept: wp.array(dtype=wp.int32),
 ):
-    """Steps 3 and 7: not explained by a stronger peak's sidelobes
+    """Steps 3 and 7, one block per candidate ``j`` (lanes over the stronger candidates ``i``,
+    a tile max of their verdicts): not explained by a stronger peak's sidelobes
     (``|r_j|^2 < margin |r_i|^2 A_env W_env``, main lobes excepted), ``rho >= min_fit``, in
     range and within the dynamic range. ``lobes`` = (beam lobe, range lobe), ``limits`` =
     (sidelobe margin, min_fit, dynamic-range factor); the range limit is applied by ``compact``."""
-    j = wp.tid()
+    j, lane = wp.tid()
     if j >= n_sel[0]:
         return
     bj = sel[j, 0]
     kj = F(sel[j, 1])
     pj = sel_p[j]
-    masked = wp.bool(False)
-    for i in range(j):
+    masked = wp.int32(0)
+    for i in range(lane, j, wp.block_dim()):
         acc = wp.vec2d(F(0.0), F(0.0))
         for e in range(steer.shape[1]):
             fe = f[bj, e]
@@ -451,9 +475,11 @@ def mask_accept(
         )
         main = wp.abs(_wrap(beams[bj] - phi[i])) < lobes[0] and wp.abs(kj - kappa[i]) < lobes[1]
         if pj < limits[0] * pred and not main:
-            masked = True
-    ok = (not masked) and rho[j] >= limits[1] and pj >= sel_p[0] * limits[2]
-    accept[j] = wp.where(ok, 1, 0)
+            masked = 1
+    any_masked = wp.tile_max(wp.tile(masked))[0]
+    if lane == 0:
+        ok = any_masked == 0 and rho[j] >= limits[1] and pj >= sel_p[0] * limits[2]
+        accept[j] = wp.where(ok, 1, 0)
 
 
 @wp.kernel(enable_backward=False)
@@ -547,33 +573,55 @@ def leak_q(
 
 
 @wp.kernel(enable_backward=False)
-def leak_project(
+def leak_group(
     prof: wp.array(dtype=wp.vec2d),
-    atoms_t: wp.array2d(dtype=wp.float32),
     sym: wp.array2d(dtype=F),
     col: wp.array(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
+    group: wp.array2d(dtype=mat3g),
+):
+    """``group[g, b]`` = rows ``(Re p_d[b], Im p_d[b], s_d[b])`` of the ``GROUP`` detections
+    ``d = g * GROUP + i`` (the last one repeated past ``n_det``), one broadcast load per beam in
+    ``leak_project``."""
+    g, b = wp.tid()
+    n_det = count[0]
+    if g * GROUP >= n_det:
+        return
+    n_b = sym.shape[0]
+    m = mat3g()
+    for i in range(GROUP):
+        d = wp.min(g * GROUP + i, n_det - 1)
+        pv = prof[d * n_b + b]
+        m[0, i] = pv[0]
+        m[1, i] = pv[1]
+        m[2, i] = sym[b, col[d]]
+    group[g, b] = m
+
+
+@wp.kernel(enable_backward=False)
+def leak_project(
+    group: wp.array2d(dtype=mat3g),
+    atoms_t: wp.array2d(dtype=wp.float32),
     count: wp.array(dtype=wp.int32),
     ap: wp.array2d(dtype=wp.vec2d),
     asym: wp.array2d(dtype=F),
 ):
-    """``Ap[d, p] = atom_p . p_d`` and ``As[d, p] = atom_p . s_d`` for ``GROUP`` detections per
-    thread (float32 atoms, float64 sums)."""
+    """``Ap[d, p] = atom_p . p_d`` and ``As[d, p] = atom_p . s_d`` for the ``GROUP`` detections
+    of ``leak_group`` row ``g`` per thread (float32 atoms, float64 sums)."""
     g, p = wp.tid()
     n_det = count[0]
     if g * GROUP >= n_det:
         return
-    n_b = atoms_t.shape[0]
     acc_re = vec8d()
     acc_im = vec8d()
     acc_s = vec8d()
-    for b in range(n_b):
+    for b in range(atoms_t.shape[0]):
         a = F(atoms_t[b, p])
+        m = group[g, b]
         for i in range(GROUP):
-            d = wp.min(g * GROUP + i, n_det - 1)
-            pv = prof[d * n_b + b]
-            acc_re[i] = acc_re[i] + a * pv[0]
-            acc_im[i] = acc_im[i] + a * pv[1]
-            acc_s[i] = acc_s[i] + a * sym[b, col[d]]
+            acc_re[i] = acc_re[i] + a * m[0, i]
+            acc_im[i] = acc_im[i] + a * m[1, i]
+            acc_s[i] = acc_s[i] + a * m[2, i]
     for i in range(GROUP):
         d = g * GROUP + i
         if d < n_det:
@@ -628,15 +676,6 @@ def leak_basis(
         for j in range(k):
             oo -= gi * ginv[d, i, j] * gsym[col[nb[d, j]], cd]
     own_metric[d] = _abs2(op) / wp.max(oo, F(1e-30))
-
-
-@wp.func
-def _block_argmax(val: F, idx: int, none: int) -> tuple[F, int]:
-    """Block-wide ``np.argmax`` of the lanes' ``(val, idx)`` (each lane's first maximum): the
-    largest value and the smallest index reaching it (``none`` where no lane has it)."""
-    best = wp.tile_max(wp.tile(val))[0]
-    first = wp.tile_min(wp.tile(wp.where(val == best, idx, none)))[0]
-    return best, first
 
 
 @wp.kernel(enable_backward=False)
@@ -834,7 +873,11 @@ class DeviceDetector:
     """
 
     def __init__(
-        self, radar: RadarConfig, config: DetectorConfig | None = None, device: str = "cpu"
+        self,
+        radar: RadarConfig,
+        config: DetectorConfig | None = None,
+        device: str = "cpu",
+        use_graph: bool = True,
     ) -> None:
         init_warp()
         self.reference = Detector(radar, config)
@@ -899,6 +942,7 @@ class DeviceDetector:
             "kl": z(d_max, dtype=F),
             "col": z(d_max, dtype=i32),
             "q": z((d_max, d_max), dtype=wp.vec2d),
+            "group": z((-(-d_max // GROUP), n_b), dtype=mat3g),
             "ap": z((d_max, self._n_atoms), dtype=wp.vec2d),
             "asym": z((d_max, self._n_atoms), dtype=F),
             "part_val": z((d_max, self._n_parts), dtype=F),
@@ -931,6 +975,9 @@ class DeviceDetector:
         self._cuda = wp.get_device(dev).is_cuda
         self._host_out = wp.empty(self._b["out"].shape, dtype=F, device="cpu", pinned=self._cuda)
         self._graphs: dict[tuple, Any] = {}
+        self.use_graph = use_graph
+        """On CUDA, replay the sequences as captured graphs (off: plain launches, which a
+        profiler itemises per kernel)."""
         self.rounds = 0
         """Jacobi rounds of the last leakage suppression."""
 
@@ -956,9 +1003,9 @@ class DeviceDetector:
         return out
 
     def _replay(self, key: tuple, enqueue: Callable[[], None]) -> None:
-        """Run ``enqueue``: directly on the CPU; on CUDA as a graph captured on first use of
-        ``key`` (after one direct run that loads the modules)."""
-        if not self._cuda:
+        """Run ``enqueue``: directly on the CPU or without :attr:`use_graph`; on CUDA as a graph
+        captured on first use of ``key`` (after one direct run that loads the modules)."""
+        if not (self._cuda and self.use_graph):
             enqueue()
             return
         graph = self._graphs.get(key)
@@ -1061,7 +1108,7 @@ class DeviceDetector:
             device=dev,
         )
         zoom_a = self._zoom(h, "a")
-        wp.launch(
+        wp.launch_tiled(
             angle_finish,
             dim=c_max,
             inputs=[
@@ -1081,6 +1128,7 @@ class DeviceDetector:
                 b["steer"],
                 b["own"],
             ],
+            block_dim=CANDIDATE_BLOCK,
             device=dev,
         )
         limits = wp.vec3d(
@@ -1088,7 +1136,7 @@ class DeviceDetector:
             cfg.min_fit,
             10.0 ** (-cfg.dynamic_range_db / 10.0),
         )
-        wp.launch(
+        wp.launch_tiled(
             mask_accept,
             dim=c_max,
             inputs=[
@@ -1108,6 +1156,7 @@ class DeviceDetector:
                 limits,
                 b["accept"],
             ],
+            block_dim=CANDIDATE_BLOCK,
             device=dev,
         )
         wp.launch(
@@ -1161,10 +1210,17 @@ class DeviceDetector:
             inputs=[prof, t["sym"], b["col"], b["n_det"], b["q"]],
             device=dev,
         )
+        n_groups = b["group"].shape[0]
+        wp.launch(
+            leak_group,
+            dim=b["group"].shape,
+            inputs=[prof, t["sym"], b["col"], b["n_det"], b["group"]],
+            device=dev,
+        )
         wp.launch(
             leak_project,
-            dim=(-(-d_max // GROUP), self._n_atoms),
-            inputs=[prof, t["atoms_t"], t["sym"], b["col"], b["n_det"], b["ap"], b["asym"]],
+            dim=(n_groups, self._n_atoms),
+            inputs=[b["group"], t["atoms_t"], b["n_det"], b["ap"], b["asym"]],
             device=dev,
         )
 

@@ -5,10 +5,11 @@ import pytest
 import warp as wp
 
 from radarmap.kernels.correlation import (
+    PROFILE_BINS,
     PROFILE_BLOCK,
     correlate_warp,
-    correlation_kernels,
     correlation_tables,
+    launch_range_profile,
 )
 from radarmap.radar.correlation import correlate_numpy
 
@@ -51,26 +52,26 @@ def test_tone_peaks_at_its_bin():
 
 @pytest.mark.parametrize(("dtype", "tol"), [(np.float32, 1e-5), (np.float64, 1e-12)])
 @pytest.mark.parametrize("lanes", [False, True], ids=["block1", "cpu-blocks"])
-def test_tiled_range_profile_matches_numpy(monkeypatch, dtype, tol, lanes):
-    """``range_profile`` alone (one block per (beam, bin), lanes summing strided subcarriers,
-    then a tile sum) against the direct numpy DFT on random ``Hhat``; ``cpu-blocks`` runs the
-    CPU device with ``PROFILE_BLOCK`` cooperative lanes, as on CUDA."""
+@pytest.mark.parametrize(("bins", "block_dim"), [(PROFILE_BINS, PROFILE_BLOCK), (1, 64), (16, 32)])
+def test_tiled_range_profile_matches_numpy(monkeypatch, dtype, tol, lanes, bins, block_dim):
+    """``range_profile`` alone (one block per beam and ``bins`` bins, lanes summing strided
+    subcarriers with rotated twiddles, then a tile sum) against the direct numpy DFT on random
+    ``Hhat``; ``cpu-blocks`` runs the CPU device with ``block_dim`` cooperative lanes, as on
+    CUDA. ``n_sub`` is not a multiple of the block, ``n_k`` not one of ``bins``."""
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", lanes)
     rng = np.random.default_rng(11)
-    n_b, n_sub, pad, n_k = 3, 301, 4, 57  # n_sub not a multiple of the block
+    n_b, n_sub, pad, n_k = 3, 301, 4, 57
     cplx = np.complex128 if dtype == np.float64 else np.complex64
     h = (rng.standard_normal((n_b, n_sub)) + 1j * rng.standard_normal((n_b, n_sub))).astype(cplx)
     w = rng.uniform(0.1, 1.0, n_sub)
     tables = correlation_tables(tuple(w), pad * n_sub, "cpu", dtype == np.float64)
-    _, prof_k = correlation_kernels(dtype == np.float64)
     vec = wp.vec2d if dtype == np.float64 else wp.vec2f
     h_wp = wp.array(h.view(dtype).reshape(n_b, n_sub, 2), dtype=vec, device="cpu")
-    r_wp = wp.zeros((n_b, n_k), dtype=vec, device="cpu")
-    wp.launch_tiled(
-        prof_k, dim=(n_b, n_k), inputs=[h_wp, *tables, r_wp], block_dim=PROFILE_BLOCK, device="cpu"
-    )
+    r_wp = wp.full((n_b, n_k + 1), vec(7.0, 7.0), dtype=vec, device="cpu")
+    launch_range_profile(h_wp, r_wp[:, :n_k], tables, "cpu", bins, block_dim)
     n, k = np.arange(n_sub), np.arange(n_k)
     twiddle = np.exp(2j * np.pi * np.outer(n, k) / (pad * n_sub))
     r_np = (h.astype(np.complex128) * w) @ twiddle / w.sum()
     r = r_wp.numpy().view(cplx)[..., 0]
-    assert np.max(np.abs(r - r_np)) / np.max(np.abs(r_np)) < tol
+    assert np.max(np.abs(r[:, :n_k] - r_np)) / np.max(np.abs(r_np)) < tol
+    np.testing.assert_array_equal(r[:, n_k], 7.0 + 7.0j)  # nothing written past the bins

@@ -15,7 +15,16 @@ import warp as wp
 
 from radarmap.geometry import wrap_angle
 from radarmap.kernels.correlation import correlate_on_device
-from radarmap.kernels.detection import ARGMAX_BLOCK, ATOM_CHUNK, DeviceDetector, leak_argmax
+from radarmap.kernels.detection import (
+    ARGMAX_BLOCK,
+    ATOM_CHUNK,
+    GROUP,
+    DeviceDetector,
+    leak_argmax,
+    leak_group,
+    leak_project,
+    mat3g,
+)
 from radarmap.propagation.materials import C0
 from radarmap.propagation.tracer import PathSet, trace
 from radarmap.radar import (
@@ -133,7 +142,10 @@ def test_noise_only_gives_no_detection():
     ],
     ids=["all-steps", "no-leakage"],
 )
-def test_random_inputs(dtype, config):
+@pytest.mark.parametrize("lanes", [False, True], ids=["block1", "cpu-blocks"])
+def test_random_inputs(monkeypatch, dtype, config, lanes):
+    # cpu-blocks: angle_finish / mask_accept (one block per candidate) with cooperative lanes
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", lanes)
     rng = np.random.default_rng(0)
     radar = SMALL
     n_b, n_sub, n_k = len(radar.beams_rad), radar.n_subcarriers, radar.n_bins
@@ -190,3 +202,39 @@ def test_leak_argmax_takes_the_first_maximum(monkeypatch, lanes):
     np.testing.assert_array_equal(best_val.numpy()[:-1], val.max(axis=1)[:-1])
     np.testing.assert_array_equal(best_idx.numpy()[:-1], idx[np.arange(n_d), first][:-1])
     assert best_val.numpy()[-1] == -7.0 and best_idx.numpy()[-1] == -7
+
+
+@pytest.mark.parametrize("n_det", [1, GROUP + 3])
+def test_leak_project_matches_numpy(n_det):
+    """``leak_group`` + ``leak_project`` against ``atoms @ p_d`` and ``atoms @ s_d`` on random
+    float32 atoms and float64 profiles; rows past ``n_det`` are left alone."""
+    rng = np.random.default_rng(n_det)
+    n_b, n_atoms, n_cols, d_max = 37, 301, 11, 2 * GROUP
+    prof = rng.standard_normal((d_max, n_b)) + 1j * rng.standard_normal((d_max, n_b))
+    sym = rng.standard_normal((n_b, n_cols))
+    col = rng.integers(0, n_cols, d_max).astype(np.int32)
+    atoms = rng.standard_normal((n_atoms, n_b)).astype(np.float32)
+    cpu = functools.partial(wp.array, device="cpu")
+    prof_wp = cpu(prof.reshape(-1).view(np.float64).reshape(-1, 2), dtype=wp.vec2d)
+    count = cpu([n_det], dtype=wp.int32)
+    group = wp.zeros((d_max // GROUP, n_b), dtype=mat3g, device="cpu")
+    ap = wp.full((d_max, n_atoms), wp.vec2d(7.0, 7.0), dtype=wp.vec2d, device="cpu")
+    asym = wp.full((d_max, n_atoms), 7.0, dtype=wp.float64, device="cpu")
+    sym_wp = cpu(sym, dtype=wp.float64)
+    wp.launch(
+        leak_group,
+        dim=group.shape,
+        inputs=[prof_wp, sym_wp, cpu(col, dtype=wp.int32), count, group],
+        device="cpu",
+    )
+    wp.launch(
+        leak_project,
+        dim=(group.shape[0], n_atoms),
+        inputs=[group, cpu(np.ascontiguousarray(atoms.T), dtype=wp.float32), count, ap, asym],
+        device="cpu",
+    )
+    a64 = atoms.astype(np.float64)
+    ap_np = ap.numpy().view(np.complex128)[..., 0]
+    np.testing.assert_allclose(ap_np[:n_det], (a64 @ prof[:n_det].T).T, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(asym.numpy()[:n_det], (a64 @ sym[:, col[:n_det]]).T, rtol=1e-12)
+    assert np.all(ap_np[n_det:] == 7.0 + 7.0j) and np.all(asym.numpy()[n_det:] == 7.0)
