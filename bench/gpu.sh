@@ -9,4 +9,4 @@ OUT=${OUT:-out/gpu}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv | tee "$OUT/card.txt"
 python3 bench/bench_filter_step.py --device cuda:0 --skip-cpu --out "$OUT" 2>&1 | tee "$OUT/filter_step.log"
-python3 bench/bench_frontend.py --device cuda:0 --out "$OUT" 2>&1 | tee "$OUT/frontend.log"
+python3 bench/bench_frontend.py --device cuda:0 --profile --out "$OUT" 2>&1 | tee "$OUT/frontend.log"
