@@ -5,7 +5,7 @@
 # host side: Zenoh decode, validation, queues, landmark extraction, online maps), the load in
 # one generator process per 500 UEs. Usage there, after Warp and the wheels (.whl: eclipse-zenoh,
 # grpcio, grpcio-health-checking, grpcio-reflection, protobuf) are installed in /tmp/site:
-#   DEVICES="500 1000 2000" bash bench/gpu_service.sh
+#   DEVICES="200 300 400 500 1000" bash bench/gpu_service.sh
 set -uo pipefail
 export PYTHONPATH=/tmp/site:.${PYTHONPATH:+:$PYTHONPATH}
 export PYTHONUNBUFFERED=1
@@ -15,7 +15,7 @@ mkdir -p "$OUT"
 # compiles and caches the CUDA kernels, so that no timed run pays for it
 python3 bench/bench_service.py zenoh --backend warp --devices 20 --rate 10 --duration 3 \
   > "$OUT/service_warmup.json" || exit 1
-for N in ${DEVICES:-500 1000 2000}; do
+for N in ${DEVICES:-200 300 400 500 1000}; do
   G=$(( (N + 499) / 500 ))
   python3 bench/bench_service.py zenoh --backend warp --devices "$N" --rate 10 --detections 30 \
     --duration "$DURATION" --generators "$G" > "$OUT/service_warp_$N.json" || exit 1
