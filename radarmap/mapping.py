@@ -38,6 +38,18 @@ class LandmarkEstimates:
     covs: np.ndarray  # (L, 2, 2) its covariance
     weights: np.ndarray  # (L,) summed weight of the group
 
+    def select(self, rows: np.ndarray) -> "LandmarkEstimates":
+        """The estimates of ``rows`` (indices or a boolean mask) at the same step."""
+        return LandmarkEstimates(
+            self.step,
+            self.ue_xy,
+            self.birth_ids[rows],
+            self.types[rows],
+            self.xy[rows],
+            self.covs[rows],
+            self.weights[rows],
+        )
+
     def to_dict(self) -> dict:
         """JSON-ready form."""
         return {
@@ -341,17 +353,20 @@ class OnlineMap:
 
     def update_rows(self, est: LandmarkEstimates) -> np.ndarray:
         """Add one step; return the rows of ``est`` that the map shows (one per landmark)."""
-        return OnlineMap.update_many([self], [est])[0]
+        return OnlineMap.update_many([self], [est])[0][0]
 
     @staticmethod
     def update_many(
         maps: Sequence["OnlineMap"], ests: Sequence[LandmarkEstimates]
-    ) -> list[np.ndarray]:
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
         """:meth:`update_rows` of many maps (one step each) in one pass, with the extraction
         rules of ``maps[0].config`` for all of them (the caller groups maps by config).
 
-        The counters of all maps are concatenated and keyed by (map, birth id), updated with
-        array operations over every birth of every map at once, and split back into the maps.
+        Per map: the rows of its ``est`` that it shows, and which rows belong to a birth
+        present at this step (mass over both types >= the extraction threshold; the only rows
+        :func:`postprocess` reads). The counters of all maps are concatenated and keyed by
+        (map, birth id), updated with array operations over every birth of every map at once,
+        and split back into the maps.
         """
         config = maps[0].config
         n_maps = len(maps)
@@ -411,7 +426,8 @@ class OnlineMap:
         else:
             rows = np.zeros(0, dtype=np.intp)
         row_bounds = np.r_[0, np.cumsum(row_counts)]
-        shown_owner = row_owner[rows]
+        # rows follow the births, which are sorted by map: their owners are non-decreasing
+        shown_bounds = np.searchsorted(row_owner[rows], np.arange(n_maps + 1))
         birth_bounds = np.searchsorted(births // span, np.arange(n_maps + 1))
         out = []
         for i, m in enumerate(maps):
@@ -420,7 +436,8 @@ class OnlineMap:
             m._samples, m._type_weight = samples[lo:hi].copy(), type_weight[lo:hi].copy()
             m._reference, m._low = reference[lo:hi].copy(), low[lo:hi].copy()
             m._high = high[lo:hi].copy()
-            out.append(rows[shown_owner == i] - row_bounds[i])
+            shown_rows = rows[shown_bounds[i] : shown_bounds[i + 1]] - row_bounds[i]
+            out.append((shown_rows, row_present[row_bounds[i] : row_bounds[i + 1]]))
         return out
 
     def to_arrays(self) -> dict[str, np.ndarray]:

@@ -130,10 +130,16 @@ class Device:
 
     # -- worker thread -------------------------------------------------------------------
     def record(
-        self, est: LandmarkEstimates, shown: np.ndarray, batch: ValidBatch, now_ns: int
+        self,
+        est: LandmarkEstimates,
+        shown: np.ndarray,
+        present: np.ndarray,
+        batch: ValidBatch,
+        now_ns: int,
     ) -> None:
-        """Fold one step's landmarks (``shown``: the rows the online map shows) into the
-        history and the snapshot."""
+        """Fold one step's landmarks into the snapshot (``shown``: the rows the online map
+        shows) and the history (``present``: the rows of births present at this step, the only
+        ones the post-processing reads; about half of all rows under clutter)."""
         snap = MapSnapshot(
             steps=self.filter.steps,
             last_seq=batch.seq,
@@ -146,8 +152,9 @@ class Device:
             weights=est.weights[shown],
             birth_ids=est.birth_ids[shown],
         )
+        kept = est if present.all() else est.select(present)
         with self.lock:
-            self.history.append(est)
+            self.history.append(kept)
             self.snapshot = snap
 
     # -- any thread ----------------------------------------------------------------------
@@ -217,8 +224,8 @@ def record_steps(
     )
     shown = OnlineMap.update_many([d.online for d, _ in items], ests)
     updated = []
-    for (device, batch), est, rows in zip(items, ests, shown, strict=True):
-        device.record(est, rows, batch, now_ns)
+    for (device, batch), est, (rows, present) in zip(items, ests, shown, strict=True):
+        device.record(est, rows, present, batch, now_ns)
         updated.append((device, device.snapshot))
     return updated
 

@@ -130,8 +130,37 @@ def test_many_maps_at_once_equal_each_map_alone() -> None:
             one = extract_landmarks(k, ues[i], mixtures[i])
             for name in ("birth_ids", "types", "xy", "covs", "weights", "ue_xy"):
                 np.testing.assert_array_equal(getattr(many[i], name), getattr(one, name))
-            np.testing.assert_array_equal(shown[i], alone[i].update_rows(one))
+            np.testing.assert_array_equal(shown[i][0], alone[i].update_rows(one))
+            mass = {int(b): 0.0 for b in one.birth_ids}
+            for b, w in zip(one.birth_ids, one.weights, strict=True):
+                mass[int(b)] += float(w)
+            want = [mass[int(b)] >= config.extraction_threshold for b in one.birth_ids]
+            assert shown[i][1].tolist() == want
             a, b = together[i].to_arrays(), alone[i].to_arrays()
             for name in a:
                 np.testing.assert_array_equal(a[name], b[name])
-    assert sum(len(s) for s in shown) > 0
+    assert sum(len(s[0]) for s in shown) > 0
+
+
+def test_a_history_of_present_births_only_post_processes_to_the_same_map() -> None:
+    """The service keeps only the rows of births present at each step (update_many's mask):
+    postprocess reads no other row, so the map is the same."""
+    from radarmap.filter.config import preset_config
+    from radarmap.measurement import SingleBounceModel, simulate_scans
+    from radarmap.scenario import load_scenario
+    from radarmap.simulate import run_filter
+
+    config = preset_config("paper")
+    scans = simulate_scans(
+        load_scenario("corridor"), SingleBounceModel(), np.random.default_rng(2), 0.5
+    )
+    full = run_filter(scans, config)
+    online = OnlineMap(config)
+    kept = [est.select(OnlineMap.update_many([online], [est])[0][1]) for est in full]
+    assert sum(len(e.birth_ids) for e in kept) < sum(len(e.birth_ids) for e in full)
+    a, b = postprocess(full, config), postprocess(kept, config)
+    assert [(lm.birth_id, lm.type) for lm in a.landmarks] == [
+        (lm.birth_id, lm.type) for lm in b.landmarks
+    ]
+    np.testing.assert_array_equal(a.walls, b.walls)
+    np.testing.assert_array_equal(a.scatterers, b.scatterers)
