@@ -25,7 +25,6 @@ from radarmap.kernels.detection import (
     leak_project,
     mat3g,
 )
-from radarmap.propagation.materials import C0
 from radarmap.propagation.tracer import PathSet, trace
 from radarmap.radar import (
     Detections,
@@ -33,6 +32,7 @@ from radarmap.radar import (
     Frontend,
     RadarConfig,
     synthesize_sweep,
+    two_way_path,
     wall_echo,
 )
 from radarmap.scenario import load_scenario
@@ -44,21 +44,6 @@ SMALL = RadarConfig(n_subcarriers=396, n_symbols=2)
 @functools.cache
 def _detector(radar: RadarConfig, config: DetectorConfig | None = None) -> DeviceDetector:
     return DeviceDetector(radar, config, "cpu")
-
-
-def _two_way(d_m: float, aod: float, aoa: float, gain: complex) -> PathSet:
-    tau = 2.0 * d_m / C0
-    return PathSet(
-        delay_s=np.array([tau]),
-        gain=np.array([gain * np.exp(-2j * np.pi * 30e9 * tau)]),
-        aod_az=np.array([aod]),
-        aod_el=np.zeros(1),
-        aoa_az=np.array([aoa]),
-        aoa_el=np.zeros(1),
-        bounces=np.full(1, 2),
-        first_hit=np.zeros((1, 3)),
-        kind=np.zeros(1, dtype=np.int64),
-    )
 
 
 def assert_same(ref: Detections, dev: Detections) -> None:
@@ -102,8 +87,8 @@ def test_multi_echo_close_pairs_and_leakage(monkeypatch, lanes):
         [
             wall_echo(1.1, up),
             wall_echo(1.1, down),
-            _two_way(2.2, down, up, g),
-            _two_way(2.2, up, down, g),
+            two_way_path(2.2, down, up, g),
+            two_way_path(2.2, up, down, g),
             wall_echo(4.0, 0.3),
             wall_echo(4.3, 0.3),  # close in range
             wall_echo(6.0, 2.0),

@@ -16,6 +16,7 @@ from radarmap.radar import (
     single_path_accuracy,
     suppress_ghosts,
     synthesize_sweep,
+    two_way_path,
     wall_echo,
 )
 from radarmap.radar.array import beam_gains, beamformers, element_directivity
@@ -111,21 +112,6 @@ def test_l1_estimator_matches_a_single_path():
     assert fe.radar is cfg
 
 
-def _two_way(d_m: float, aod: float, aoa: float, gain: complex) -> PathSet:
-    tau = 2.0 * d_m / C0
-    return PathSet(
-        delay_s=np.array([tau]),
-        gain=np.array([gain * np.exp(-2j * np.pi * 30e9 * tau)]),
-        aod_az=np.array([aod]),
-        aod_el=np.zeros(1),
-        aoa_az=np.array([aoa]),
-        aoa_el=np.zeros(1),
-        bounces=np.full(1, 2),
-        first_hit=np.zeros((1, 3)),
-        kind=np.zeros(1, dtype=np.int64),
-    )
-
-
 def test_leakage_of_a_wall_to_wall_double_bounce_is_dropped():
     # A corridor 2.2 m wide: both walls 1.1 m away, and the double bounce south -> north wall
     # (and its time reverse) at 2.2 m with AoD != AoA, seen only through the beam sidelobes.
@@ -135,8 +121,8 @@ def test_leakage_of_a_wall_to_wall_double_bounce_is_dropped():
         [
             wall_echo(1.1, up),
             wall_echo(1.1, down),
-            _two_way(2.2, down, up, g),
-            _two_way(2.2, up, down, g),
+            two_way_path(2.2, down, up, g),
+            two_way_path(2.2, up, down, g),
         ]
     )
     cfg = RadarConfig(n_symbols=1)

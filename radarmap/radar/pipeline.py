@@ -89,6 +89,26 @@ def wall_echo(distance_m: float, azimuth_rad: float, carrier_hz: float = 30e9) -
     )
 
 
+def two_way_path(
+    distance_m: float, aod_rad: float, aoa_rad: float, gain: complex, carrier_hz: float = 30e9
+) -> PathSet:
+    """One double-bounce path of round-trip delay ``2 distance_m / c`` that leaves at
+    ``aod_rad`` and returns at ``aoa_rad`` (AoD != AoA: the leakage the detector suppresses);
+    ``gain`` without the carrier phase, which is applied here."""
+    tau = 2.0 * distance_m / C0
+    return PathSet(
+        delay_s=np.array([tau]),
+        gain=np.array([gain * np.exp(-2j * np.pi * carrier_hz * tau)]),
+        aod_az=np.array([aod_rad]),
+        aod_el=np.zeros(1),
+        aoa_az=np.array([aoa_rad]),
+        aoa_el=np.zeros(1),
+        bounces=np.full(1, 2),
+        first_hit=np.zeros((1, 3)),
+        kind=np.zeros(1, dtype=np.int64),
+    )
+
+
 @dataclass(frozen=True)
 class AccuracyReport:
     """Errors of the strongest detection against single wall echoes."""
