@@ -49,7 +49,6 @@ import warp as wp
 
 from radarmap.kernels.correlation import _as_vec2
 from radarmap.kernels.runtime import init_warp
-from radarmap.propagation.materials import C0
 from radarmap.radar.array import element_directivity, steering
 from radarmap.radar.config import RadarConfig
 from radarmap.radar.detection import Detections, Detector, DetectorConfig
@@ -854,17 +853,6 @@ def ghosts_pack(
     out[d, 6] = wp.where(kept, F(1.0), F(0.0))
 
 
-def _empty() -> Detections:
-    return Detections(
-        np.zeros((0, 2)),
-        np.zeros((0, 2, 2)),
-        np.zeros(0),
-        np.zeros(0, np.intp),
-        np.zeros(0, np.intp),
-        np.zeros(0),
-    )
-
-
 class DeviceDetector:
     """:class:`radarmap.radar.detection.Detector` on a Warp device (module docstring).
 
@@ -1043,14 +1031,10 @@ class DeviceDetector:
             self._replay(("round", parity), functools.partial(self._enqueue_round, parity))
             rows = self._read_out()
         if n_det == 0:
-            return _empty()
+            return Detections.empty()
         rows = rows[:n_det].copy()
         snr = rows[:, 2] / radar.profile_noise_var
-        var_d = (C0 / 2) ** 2 * 3.0 / (2 * np.pi**2 * radar.bandwidth_hz**2 * snr)
-        var_a = ref._bw3**2 / (2.56 * 2.0 * snr)
-        cov = np.zeros((n_det, 2, 2))
-        cov[:, 0, 0] = var_d + cfg.range_floor_m**2
-        cov[:, 1, 1] = var_a + cfg.angle_floor_rad**2
+        cov = ref.covariance(snr)
         dets = Detections(
             rows[:, :2].copy(),
             cov,

@@ -125,6 +125,18 @@ class Detections:
     def __len__(self) -> int:
         return len(self.z)
 
+    @classmethod
+    def empty(cls) -> Detections:
+        """No detections."""
+        return cls(
+            np.zeros((0, 2)),
+            np.zeros((0, 2, 2)),
+            np.zeros(0),
+            np.zeros(0, np.intp),
+            np.zeros(0, np.intp),
+            np.zeros(0),
+        )
+
     def select(self, keep: np.ndarray) -> Detections:
         """The detections where ``keep`` (bool or indices)."""
         return Detections(
@@ -250,14 +262,7 @@ class Detector:
         power = r.real.astype(np.float64) ** 2 + r.imag.astype(np.float64) ** 2
         bi, ki = self._candidates(power)
         if len(bi) == 0:
-            return Detections(
-                np.zeros((0, 2)),
-                np.zeros((0, 2, 2)),
-                np.zeros(0),
-                np.zeros(0, np.intp),
-                np.zeros(0, np.intp),
-                np.zeros(0),
-            )
+            return Detections.empty()
         pw = power[bi, ki]
         kappa = self._refine_range(h, power, bi, ki)
         phi, rho = self._refine_angle(h, bi, kappa)
@@ -265,16 +270,22 @@ class Detector:
         keep &= kappa * radar.bin_m <= radar.max_range_m
         keep &= pw >= pw[0] * 10.0 ** (-cfg.dynamic_range_db / 10.0)
         snr = pw / radar.profile_noise_var
-        var_d = (C0 / 2) ** 2 * 3.0 / (2 * np.pi**2 * radar.bandwidth_hz**2 * snr)
-        var_a = self._bw3**2 / (2.56 * 2.0 * snr)
-        cov = np.zeros((len(bi), 2, 2))
-        cov[:, 0, 0] = var_d + cfg.range_floor_m**2
-        cov[:, 1, 1] = var_a + cfg.angle_floor_rad**2
+        cov = self.covariance(snr)
         dets = Detections(np.column_stack((kappa * radar.bin_m, phi)), cov, snr, bi, ki, rho)
         dets = dets.select(np.flatnonzero(keep)[: cfg.max_detections])
         if cfg.leakage_suppression:
             dets = self.suppress_leakage(h, dets)
         return suppress_ghosts(dets, cfg) if cfg.ghost_suppression else dets
+
+    def covariance(self, snr: np.ndarray) -> np.ndarray:
+        """Step 6: ``(D, 2, 2)`` covariances of detections of linear peak SNR ``snr``."""
+        cfg, radar = self.config, self.radar
+        var_d = (C0 / 2) ** 2 * 3.0 / (2 * np.pi**2 * radar.bandwidth_hz**2 * snr)
+        var_a = self._bw3**2 / (2.56 * 2.0 * snr)
+        cov = np.zeros((len(snr), 2, 2))
+        cov[:, 0, 0] = var_d + cfg.range_floor_m**2
+        cov[:, 1, 1] = var_a + cfg.angle_floor_rad**2
+        return cov
 
     def _pair_atoms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Symmetric atoms ``|G_b(phi)|^2`` ``(B, A)`` on the leakage grid, and the asymmetric
