@@ -65,6 +65,12 @@ class NullStepper:
         return out
 
 
+def latency_fields(summary: dict[str, float]) -> dict[str, float]:
+    """A LatencyHistogram summary as the report's latency_ms_* fields."""
+    out = {f"latency_ms_{q}": round(summary[f"{q}_ms"], 2) for q in ("p50", "p90", "p99", "max")}
+    return {**out, "latency_batches": summary["count"]}
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -262,11 +268,7 @@ def bench_zenoh(args) -> dict:
             "stepper_calls": s.stepper_calls,
             "mean_devices_per_step": round(s.applied / max(s.stepper_calls, 1), 1),
             "maps_published": s.maps_published,
-            "latency_ms_p50": round(lat["p50_ms"], 2),
-            "latency_ms_p90": round(lat["p90_ms"], 2),
-            "latency_ms_p99": round(lat["p99_ms"], 2),
-            "latency_ms_max": round(lat["max_ms"], 2),
-            "latency_batches": lat["count"],
+            **latency_fields(lat),
             "service_wall_s": round(wall, 2),
             "service_cpu_percent": round(100 * cpu / wall, 1),
             "service_threads_cpu_percent": cpu_delta(tc0, tc1, wall),

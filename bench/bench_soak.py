@@ -346,11 +346,7 @@ def run_soak(args) -> dict:
         "applied": applied_total,
         "offered_rate_per_s": round(args.devices * args.rate, 1),
         "ingestion_rate_per_s": round(applied_total / max(drained_at, 1e-9), 1),  # load+drain
-        "latency_ms_p50": round(summary["p50_ms"], 2),
-        "latency_ms_p90": round(summary["p90_ms"], 2),
-        "latency_ms_p99": round(summary["p99_ms"], 2),
-        "latency_ms_max": round(summary["max_ms"], 2),
-        "latency_batches": summary["count"],
+        **bs.latency_fields(summary),
         "service_cpu_s": round(cpu_s, 1),
     }
     ok = True
