@@ -369,10 +369,9 @@ class MappingCore:
         self._task: asyncio.Task | None = None
         self._closing = False
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="radarmap-step")
-        self._step_threads = config.step_threads
         # chunks 1.. of a step; chunk 0 runs on the step worker itself
         self._chunk_pool = ThreadPoolExecutor(
-            max(1, self._step_threads - 1), thread_name_prefix="radarmap-chunk"
+            max(1, config.step_threads - 1), thread_name_prefix="radarmap-chunk"
         )
         # durable state (radarmap.service.durability.StateStore), None: in-memory only
         self.store = None
@@ -646,7 +645,7 @@ class MappingCore:
         t0 = time.perf_counter()
         chunks: list[tuple[list[tuple[Device, ValidBatch]], int]] = []
         for items in groups.values():
-            n = max(1, min(self._step_threads, len(items) // MIN_CHUNK_DEVICES))
+            n = max(1, min(self.config.step_threads, len(items) // MIN_CHUNK_DEVICES))
             size = -(-len(items) // n)
             chunks += [(items[i * size : (i + 1) * size], i) for i in range(n)]
         futures = [self._chunk_pool.submit(self._step_chunk, *c) for c in chunks[1:]]
