@@ -10,8 +10,10 @@ of ``y`` and ``x`` and the copy back; ``detect_s`` the detector (numpy, host);
 (:class:`radarmap.kernels.detection.DeviceDetector`) on the correlation output already on the
 device, including its read-backs (packed rows + status, one per leakage round);
 ``sweep_device_s`` the two correlation launches plus the device detection (data on the
-device). Bytes moved by launch 1: ``y`` and ``x`` complex64 (2 x 63.9 MB) read plus ``Hhat``
-written; the floor at 3.35 TB/s (H100 SXM HBM3) is reported.
+device); ``corridor`` the same device sweep on a ray-traced corridor position (3 m along the
+built-in corridor at 1 m steps, up to 3 bounces: tens of detections and several leakage
+rounds, the realistic load). Bytes moved by launch 1: ``y`` and ``x`` complex64 (2 x 63.9
+MB) read plus ``Hhat`` written; the floor at 3.35 TB/s (H100 SXM HBM3) is reported.
 Writes ``DIR/bench_frontend.json``.
 
 ``--profile`` adds Warp's CUDA activity timing (:func:`warp.timing_begin`) of one warmed-up
@@ -54,11 +56,13 @@ from radarmap.kernels.correlation import (  # noqa: E402
 )
 from radarmap.kernels.detection import DeviceDetector  # noqa: E402
 from radarmap.propagation import PathSet  # noqa: E402
+from radarmap.propagation.tracer import trace  # noqa: E402
 from radarmap.radar import Frontend, RadarConfig, single_path_accuracy, wall_echo  # noqa: E402
 from radarmap.radar.correlation import correlate_numpy  # noqa: E402
-from radarmap.radar.detection import Detector  # noqa: E402
+from radarmap.radar.detection import Detections, Detector  # noqa: E402
 from radarmap.radar.sparse import L1Config, compare_estimators  # noqa: E402
 from radarmap.radar.synthesis import synthesize_sweep  # noqa: E402
+from radarmap.scenario import load_scenario  # noqa: E402
 
 HBM_BYTES_PER_S = 3.35e12
 
@@ -72,6 +76,15 @@ def _median_time(fn, repeats: int, sync: str | None = None) -> float:
             wp.synchronize_device(sync)
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
+
+
+def _agreement(device: Detections, reference: Detections) -> tuple[bool, float]:
+    """Same count, beams and bins; then the largest ``|dz|`` (NaN where they differ)."""
+    same = len(device) == len(reference) and bool(
+        np.array_equal(device.beam, reference.beam) and np.array_equal(device.bin, reference.bin)
+    )
+    dz = float(np.max(np.abs(device.z - reference.z), initial=0.0)) if same else float("nan")
+    return same, dz
 
 
 def profile(name: str, fn: Callable[[], object], device: str) -> dict:
@@ -212,10 +225,7 @@ def main() -> int:
         device_detector.detect(h_d, r_d)
 
     sweep_device_s = _median_time(sweep_device, args.repeats, sync=dev)
-    same = len(dets_dev) == len(dets) and bool(
-        np.array_equal(dets_dev.beam, dets.beam) and np.array_equal(dets_dev.bin, dets.bin)
-    )
-    dz = float(np.max(np.abs(dets_dev.z - dets.z), initial=0.0)) if same else float("nan")
+    same, dz = _agreement(dets_dev, dets)
     profiles = {}
     if args.profile:
         profiles["correlation"] = profile("correlation", launches, dev)
@@ -226,6 +236,31 @@ def main() -> int:
         )
         device_detector.use_graph = True
         profiles["range_profile_variants"] = tune_range_profile(h_d, r_d, tables, dev)
+
+    # The realistic load: a ray-traced corridor sweep, into the same device buffers.
+    scenario = load_scenario("corridor")
+    corridor = synthesize_sweep(trace(scenario, scenario.ue_positions(1.0)[3]), cfg, rng)
+    y_d.assign(_as_vec2(corridor.y, np.float32, dev))
+    x_d.assign(_as_vec2(corridor.x, np.float32, dev))
+    launches()
+    hc, rc = correlate_numpy(corridor.y, corridor.x, cfg.window_weights, cfg.n_fft, cfg.n_bins)
+    corridor_ref = detector.detect(hc, rc)
+    corridor_dev = device_detector.detect(h_d, r_d)
+    corridor_same, corridor_dz = _agreement(corridor_dev, corridor_ref)
+    corridor_s = _median_time(sweep_device, args.repeats, sync=dev)
+    corridor_out = {
+        "sweep_device_s": corridor_s,
+        "detections": len(corridor_dev),
+        "leakage_rounds": device_detector.rounds,
+        "device_detections_match": corridor_same,
+        "device_detections_max_abs_dz": corridor_dz,
+    }
+    if args.profile:
+        device_detector.use_graph = False
+        profiles["corridor_detection_kernels"] = profile(
+            "corridor detection, no graph", lambda: device_detector.detect(h_d, r_d), dev
+        )
+        device_detector.use_graph = True
 
     bytes_moved = sweep.y.nbytes + sweep.x.nbytes + h.nbytes
     rep = single_path_accuracy(Frontend(cfg, detector, "warp", dev), args.trials, seed=1)
@@ -252,6 +287,7 @@ def main() -> int:
         "achieved_bandwidth_launch1_GBps": bytes_moved / est_s / 1e9,
         "kernel_vs_numpy_rel_err": rel_err,
         "detections": dets.z.tolist(),
+        "corridor": corridor_out,
         "profile": profiles,
         "accuracy_documented_snr": rep.to_dict(),
         "accuracy_minus_60dB_tx": rep_low.to_dict(),
@@ -268,6 +304,7 @@ def main() -> int:
         ("detection, Warp (device)", detect_device_s),
         ("sweep, correlation + numpy detection", total_s + detect_s),
         ("sweep on the device (launches + detection)", sweep_device_s),
+        (f"corridor sweep on the device ({len(corridor_dev)} detections)", corridor_s),
     ]
     print(f"\n| stage ({dev}, {len(dets)} detections) | ms |\n|---|---|")
     for name, sec in rows:
