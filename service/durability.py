@@ -6,6 +6,8 @@ Layout of a state directory::
       wal/meta.json               {"format": 1, "shards": N} (fixed when the dir is created)
       wal/SS-NNNNNNNN.log          segment NNNNNNNN of shard SS
       snapshots/<device_id>.snap   the latest snapshot of one device
+      snapshots/<device_id>.<incarnation>.<first>-<last>.hist
+                                   a chunk of its landmark history (steps first..last)
 
 **Write-ahead log, per shard.** A device's records all go to shard ``crc32(device_id) % N``,
 so its records are totally ordered in that shard's segments; one fsync covers every device of
@@ -38,6 +40,17 @@ position, birth counter, steps, last applied seq, config, landmark history, Onli
 and the published map); :meth:`StateStore.write_snapshot` writes it as an ``.npz`` (no pickle)
 behind an 8-byte magic and a CRC32, atomically: temp file, fsync, rename, fsync of the
 directory. Leftover ``*.tmp`` files (a crash mid-snapshot) are removed at recovery.
+
+**History chunks.** The landmark history (up to ``history_steps`` rows per device, the bulk of
+a snapshot: ~2 MB at 2 000 steps) is not rewritten by every snapshot. Each snapshot writes only
+the history rows recorded since the device's previous one, as a chunk file (same framing, magic
+``RMHIST1``), and lists the chunks it needs with the step range of each; chunks wholly older
+than the bounded history are deleted after the snapshot's rename, and when a device would need
+more than ``MAX_HISTORY_CHUNKS`` chunks its whole history is written as one. A chunk is
+written (and fsynced) before the snapshot that names it, so a crash leaves at worst an
+unreferenced chunk, removed at recovery. A chunk that cannot be read is reported in
+``Recovery.problems``; the device is restored without those history rows (its filter state
+and published map are in the snapshot itself).
 
 **Compaction.** :meth:`StateStore.compact` starts a new segment and deletes the oldest segments
 whose every record is covered: a batch of the device's current incarnation with seq <= its
@@ -92,6 +105,9 @@ FSYNC_POLICIES = ("always", "interval", "never")
 
 SEGMENT_MAGIC = b"RMWAL1\n\x00"
 SNAPSHOT_MAGIC = b"RMSNAP1\x00"
+HISTORY_MAGIC = b"RMHIST1\x00"
+MAX_HISTORY_CHUNKS = 8
+"""A device needing more history chunks than this gets its whole history as one chunk."""
 MAX_RECORD = 64 * 1024 * 1024
 """Largest payload accepted when reading; a longer length field is a corrupt frame."""
 
@@ -159,6 +175,11 @@ class DeviceSnapshot:
     recent_seqs: list[int] = field(default_factory=list)
     duplicates: int = 0
     rejected: int = 0
+    history_chunks: list[tuple[str, int, int]] = field(default_factory=list)
+    """(file name, first step, last step) of the chunks holding ``history`` on disk; empty: the
+    history is in the snapshot file itself."""
+    history_span: tuple[int, int] | None = None
+    """(first, last) step of ``history`` as captured (None: empty), read back with the chunks."""
 
 
 def capture_device(device: Any) -> DeviceSnapshot:
@@ -219,8 +240,87 @@ def _concat(parts: list[np.ndarray], empty_shape: tuple[int, ...], dtype: Any) -
     return np.concatenate(parts) if parts else np.zeros(empty_shape, dtype=dtype)
 
 
+def _history_arrays(h: list[LandmarkEstimates]) -> dict[str, np.ndarray]:
+    return {
+        "h_step": np.array([e.step for e in h], dtype=np.int64),
+        "h_ue": np.array([e.ue_xy for e in h], dtype=np.float64).reshape(-1, 2),
+        "h_count": np.array([len(e.birth_ids) for e in h], dtype=np.int64),
+        "h_birth": _concat([e.birth_ids for e in h], (0,), np.int64),
+        "h_types": _concat([e.types for e in h], (0,), np.int8),
+        "h_xy": _concat([e.xy for e in h], (0, 2), np.float64),
+        "h_covs": _concat([e.covs for e in h], (0, 2, 2), np.float64),
+        "h_weights": _concat([e.weights for e in h], (0,), np.float64),
+    }
+
+
+def _history_from_arrays(a: dict[str, np.ndarray]) -> list[LandmarkEstimates]:
+    history = []
+    counts = a["h_count"].tolist()
+    ends = np.cumsum(a["h_count"]).tolist()
+    for k, (step, end) in enumerate(zip(a["h_step"].tolist(), ends, strict=True)):
+        lo = end - counts[k]
+        history.append(
+            LandmarkEstimates(
+                step=step,
+                ue_xy=a["h_ue"][k],
+                birth_ids=a["h_birth"][lo:end],
+                types=a["h_types"][lo:end],
+                xy=a["h_xy"][lo:end],
+                covs=a["h_covs"][lo:end],
+                weights=a["h_weights"][lo:end],
+            )
+        )
+    return history
+
+
+def _framed(magic: bytes, arrays: dict[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, allow_pickle=False, **arrays)
+    body = buf.getvalue()
+    return _SNAP_HEAD.pack(magic, zlib.crc32(body)) + body
+
+
+def _unframed(magic: bytes, data: bytes, what: str) -> dict[str, np.ndarray]:
+    if len(data) < _SNAP_HEAD.size:
+        raise ValueError(f"{what}: truncated header")
+    found, crc = _SNAP_HEAD.unpack_from(data)
+    body = data[_SNAP_HEAD.size :]
+    if found != magic:
+        raise ValueError(f"{what}: bad magic")
+    if zlib.crc32(body) != crc:
+        raise ValueError(f"{what}: CRC mismatch")
+    with np.load(io.BytesIO(body), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def encode_history(history: list[LandmarkEstimates]) -> bytes:
+    """A history chunk file's bytes: magic, CRC32, ``.npz`` of the rows' arrays."""
+    return _framed(HISTORY_MAGIC, _history_arrays(history))
+
+
+def decode_history(data: bytes) -> list[LandmarkEstimates]:
+    """The rows of :func:`encode_history`; ValueError when the bytes are not a chunk."""
+    return _history_from_arrays(_unframed(HISTORY_MAGIC, data, "history chunk"))
+
+
+def history_chunk_name(device_id: str, incarnation: int, first_step: int, last_step: int) -> str:
+    """File name of a chunk of ``device_id``'s history holding steps first..last."""
+    return f"{device_id}.{incarnation}.{first_step:012d}-{last_step:012d}.hist"
+
+
+def _chunk_device(name: str) -> str | None:
+    """The device id of a history chunk's file name (None when it is not one)."""
+    parts = name.rsplit(".", 3)
+    if len(parts) != 4 or parts[3] != "hist" or not parts[1].isdigit():
+        return None
+    return parts[0]
+
+
 def encode_snapshot(snap: DeviceSnapshot) -> bytes:
-    """The snapshot file's bytes: magic, CRC32 of the rest, an ``.npz`` archive (no pickle)."""
+    """The snapshot file's bytes: magic, CRC32 of the rest, an ``.npz`` archive (no pickle).
+
+    With ``snap.history_chunks`` the history is named by its chunk files (module docstring,
+    *History chunks*) instead of being stored in the archive."""
     arrays: dict[str, np.ndarray] = {}
     mix = snap.filter.mixture
     arrays.update(
@@ -232,17 +332,8 @@ def encode_snapshot(snap: DeviceSnapshot) -> bytes:
     )
     if snap.filter.ue_xy is not None:
         arrays["f_ue"] = np.asarray(snap.filter.ue_xy, dtype=np.float64)
-    h = snap.history
-    arrays.update(
-        h_step=np.array([e.step for e in h], dtype=np.int64),
-        h_ue=np.array([e.ue_xy for e in h], dtype=np.float64).reshape(-1, 2),
-        h_count=np.array([len(e.birth_ids) for e in h], dtype=np.int64),
-        h_birth=_concat([e.birth_ids for e in h], (0,), np.int64),
-        h_types=_concat([e.types for e in h], (0,), np.int8),
-        h_xy=_concat([e.xy for e in h], (0, 2), np.float64),
-        h_covs=_concat([e.covs for e in h], (0, 2, 2), np.float64),
-        h_weights=_concat([e.weights for e in h], (0,), np.float64),
-    )
+    if not snap.history_chunks:
+        arrays.update(_history_arrays(snap.history))
     arrays.update({f"o_{k}": v for k, v in snap.online.to_arrays().items()})
     map_meta: dict[str, Any] = {}
     for f in dataclasses.fields(snap.map):
@@ -264,47 +355,27 @@ def encode_snapshot(snap: DeviceSnapshot) -> bytes:
         "duplicates": snap.duplicates,
         "rejected": snap.rejected,
         "map": map_meta,
+        "history_chunks": [list(c) for c in snap.history_chunks],
+        "history_span": [e.step for e in snap.history[:1] + snap.history[-1:]],
     }
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    buf = io.BytesIO()
-    np.savez(buf, allow_pickle=False, **arrays)
-    body = buf.getvalue()
-    return _SNAP_HEAD.pack(SNAPSHOT_MAGIC, zlib.crc32(body)) + body
+    return _framed(SNAPSHOT_MAGIC, arrays)
 
 
 def decode_snapshot(data: bytes) -> DeviceSnapshot:
-    """The snapshot of :func:`encode_snapshot`; ValueError when the bytes are not one."""
-    if len(data) < _SNAP_HEAD.size:
-        raise ValueError("snapshot: truncated header")
-    magic, crc = _SNAP_HEAD.unpack_from(data)
-    body = data[_SNAP_HEAD.size :]
-    if magic != SNAPSHOT_MAGIC:
-        raise ValueError("snapshot: bad magic")
-    if zlib.crc32(body) != crc:
-        raise ValueError("snapshot: CRC mismatch")
-    with np.load(io.BytesIO(body), allow_pickle=False) as z:
-        a = {k: z[k] for k in z.files}
+    """The snapshot of :func:`encode_snapshot`; ValueError when the bytes are not one. A
+    snapshot with history chunks comes back with an empty ``history`` (``history_chunks`` and
+    ``history_span`` say what to read: :func:`_attach_history`)."""
+    a = _unframed(SNAPSHOT_MAGIC, data, "snapshot")
     meta = json.loads(a.pop("meta").tobytes())
     config = config_from_json(meta["config"])
     mixture = GaussianMixture(
         a["f_weights"], a["f_means"], a["f_covs"], a["f_types"], a["f_birth_ids"]
     )
     state = FilterState(mixture, a.get("f_ue"), int(meta["next_birth_id"]), int(meta["steps"]))
-    history = []
-    ends = np.cumsum(a["h_count"])
-    for k, (step, end) in enumerate(zip(a["h_step"].tolist(), ends.tolist(), strict=True)):
-        lo = end - int(a["h_count"][k])
-        history.append(
-            LandmarkEstimates(
-                step=step,
-                ue_xy=a["h_ue"][k],
-                birth_ids=a["h_birth"][lo:end],
-                types=a["h_types"][lo:end],
-                xy=a["h_xy"][lo:end],
-                covs=a["h_covs"][lo:end],
-                weights=a["h_weights"][lo:end],
-            )
-        )
+    chunks = [(str(n), int(lo), int(hi)) for n, lo, hi in meta.get("history_chunks", [])]
+    history = [] if chunks else _history_from_arrays(a)
+    span = meta.get("history_span", [])
     online = OnlineMap.from_arrays(config, {k[2:]: v for k, v in a.items() if k[:2] == "o_"})
     names = {f.name for f in dataclasses.fields(MapSnapshot)}
     map_kwargs = {k: v for k, v in meta["map"].items() if k in names}
@@ -322,6 +393,8 @@ def decode_snapshot(data: bytes) -> DeviceSnapshot:
         recent_seqs=[int(s) for s in meta["recent_seqs"]],
         duplicates=int(meta["duplicates"]),
         rejected=int(meta["rejected"]),
+        history_chunks=chunks,
+        history_span=(int(span[0]), int(span[-1])) if span else None,
     )
 
 
@@ -453,6 +526,41 @@ def _snapshot_path(state_dir: str, device_id: str) -> str:
     return os.path.join(state_dir, "snapshots", device_id + ".snap")
 
 
+def _attach_history(folder: str, snap: DeviceSnapshot, problems: list[str]) -> None:
+    """Read the history chunks a snapshot names into ``snap.history`` (the rows of its span);
+    an unreadable chunk is reported and its rows are left out."""
+    if snap.history_span is None:
+        return
+    first, last = snap.history_span
+    rows: list[LandmarkEstimates] = []
+    readable = []
+    for name, lo, hi in snap.history_chunks:
+        path = os.path.join(folder, name)
+        try:
+            with open(path, "rb") as fh:
+                rows.extend(e for e in decode_history(fh.read()) if first <= e.step <= last)
+            readable.append((name, lo, hi))
+        except (ValueError, KeyError, OSError) as exc:
+            problems.append(
+                f"{path}: unreadable history chunk ({exc}), renamed to .corrupt; device "
+                f"{snap.device_id!r} is restored without its history rows of steps {lo}..{hi}"
+            )
+            if os.path.exists(path):
+                os.replace(path, path + ".corrupt")
+    snap.history, snap.history_chunks = rows, readable
+
+
+def _remove_unreferenced_chunks(state_dir: str, live: dict[str, DeviceSnapshot]) -> None:
+    """Delete the history chunks no surviving snapshot names (a crash between a chunk's write
+    and its snapshot's rename, or before old chunks were deleted; deleted devices)."""
+    folder = os.path.join(state_dir, "snapshots")
+    named = {c[0] for snap in live.values() for c in snap.history_chunks}
+    for name in os.listdir(folder):
+        if _chunk_device(name) is not None and name not in named:
+            log.info("removing an unreferenced history chunk", extra={"file": name})
+            os.remove(os.path.join(folder, name))
+
+
 def _load_snapshots(state_dir: str, problems: list[str]) -> dict[str, DeviceSnapshot]:
     out: dict[str, DeviceSnapshot] = {}
     folder = os.path.join(state_dir, "snapshots")
@@ -476,6 +584,7 @@ def _load_snapshots(state_dir: str, problems: list[str]) -> dict[str, DeviceSnap
         if snap.device_id + ".snap" != name:
             problems.append(f"{path}: holds device {snap.device_id!r}, ignored")
             continue
+        _attach_history(folder, snap, problems)
         out[snap.device_id] = snap
     return out
 
@@ -526,10 +635,12 @@ def _scan(state_dir: str) -> tuple[Recovery, dict[int, list[_Segment]], dict[str
             continue
         if snap is not None and snap.created_ns != incarnation:
             os.remove(_snapshot_path(state_dir, device_id))  # of an earlier incarnation
+            del snapshots[device_id]
             snap = None
         if any(e.kind == KIND_DELETE and e.incarnation == incarnation for e in evs):
             if snap is not None:
                 os.remove(_snapshot_path(state_dir, device_id))
+                del snapshots[device_id]
             continue
         after = snap.last_seq if snap is not None else _NO_SEQ
         by_seq: dict[int, Record] = {}
@@ -550,6 +661,8 @@ def _scan(state_dir: str) -> tuple[Recovery, dict[int, list[_Segment]], dict[str
             config, auto = snap.config, snap.auto_created
         result.devices.append(RecoveredDevice(device_id, snap, batches, config, auto, incarnation))
         incarnations[device_id] = incarnation
+    if os.path.isdir(os.path.join(state_dir, "snapshots")):
+        _remove_unreferenced_chunks(state_dir, snapshots)
     for problem in problems:
         log.warning("recovery problem", extra={"problem": problem})
     return result, segments, incarnations
@@ -571,6 +684,27 @@ def recover(state_dir: str | os.PathLike) -> Recovery:
 
 
 # -- the store -----------------------------------------------------------------------------------
+
+
+def _atomic_write(path: str, data: bytes, sync: bool, what: str) -> None:
+    """``data`` into ``path`` by a temp file and a rename (``sync``: fsync of the file before
+    the rename and of the directory after it); DurabilityError naming the path on failure."""
+    tmp = path + ".tmp"
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            if sync:
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        if sync:
+            _fsync_dir(os.path.dirname(path))
+    except OSError as exc:
+        try:
+            os.remove(tmp)
+        except OSError:
+            pass
+        raise DurabilityError(path, f"{what} write failed: {exc}", exc.errno) from exc
 
 
 def _fsync_dir(path: str) -> None:
@@ -628,6 +762,9 @@ class StateStore:
         self._shards: list[_Shard] = []
         self._live: dict[str, _Live] = {}
         self._doomed: dict[str, Ticket] = {}  # deleted: snapshot file to remove
+        self._history: dict[str, tuple[int, list[tuple[str, int, int]]]] = {}
+        """Per device: (incarnation, history chunks named by its latest written snapshot)."""
+        self._history_lock = threading.Lock()
         self._cond = threading.Condition()
         self._waiters: list[tuple[Ticket, asyncio.AbstractEventLoop, asyncio.Future]] = []
         self._failed: DurabilityError | None = None
@@ -676,6 +813,10 @@ class StateStore:
             for dev in result.devices:
                 if dev.snapshot is not None:
                     self._live[dev.device_id].snapshot_seq = dev.snapshot.last_seq
+                    self._history[dev.device_id] = (
+                        dev.snapshot.created_ns,
+                        list(dev.snapshot.history_chunks),
+                    )
             self._shards = [_Shard(i, segments.get(i, [])) for i in range(count)]
             for shard in self._shards:
                 self._open_segment(shard)
@@ -881,33 +1022,63 @@ class StateStore:
 
     # -- snapshots and compaction --------------------------------------------------------------
     def write_snapshot(self, snap: DeviceSnapshot) -> bool:
-        """Write a device's snapshot atomically; False (nothing written) when the snapshot is
-        of an incarnation that is no longer the device's current one."""
+        """Write a device's snapshot atomically, its history as chunks (module docstring);
+        False (nothing written) when the snapshot is of an incarnation that is no longer the
+        device's current one."""
         live = self._live.get(snap.device_id)
         if live is None or live.incarnation != snap.created_ns:
             return False
         path = _snapshot_path(self.state_dir, snap.device_id)
-        tmp = path + ".tmp"
-        data = encode_snapshot(snap)
-        try:
-            with open(tmp, "wb") as fh:
-                fh.write(data)
-                fh.flush()
-                if self.policy != "never":
-                    os.fsync(fh.fileno())
-            os.replace(tmp, path)
-            if self.policy != "never":
-                _fsync_dir(os.path.dirname(path))
-        except OSError as exc:
-            try:
-                os.remove(tmp)
-            except OSError:
-                pass
-            raise DurabilityError(path, f"snapshot write failed: {exc}", exc.errno) from exc
+        with self._history_lock:
+            incarnation, on_disk = self._history.get(snap.device_id, (snap.created_ns, []))
+            # chunks of an earlier incarnation are all removed after the rename
+            chunks = self._history_chunks(snap, on_disk if incarnation == snap.created_ns else [])
+            _atomic_write(
+                path,
+                encode_snapshot(dataclasses.replace(snap, history_chunks=chunks)),
+                self.policy != "never",
+                "snapshot",
+            )
+            self._history[snap.device_id] = (snap.created_ns, chunks)
+            self._remove_chunks([c for c in on_disk if c not in chunks])
         live = self._live.get(snap.device_id)
         if live is not None and live.incarnation == snap.created_ns:
             live.snapshot_seq = snap.last_seq
         return True
+
+    def _history_chunks(
+        self, snap: DeviceSnapshot, on_disk: list[tuple[str, int, int]]
+    ) -> list[tuple[str, int, int]]:
+        """Write the chunk of the history rows newer than ``on_disk`` (or, past
+        ``MAX_HISTORY_CHUNKS``, of the whole history); the chunks the snapshot names."""
+        if not snap.history:
+            return []
+        first = snap.history[0].step
+        kept = [c for c in on_disk if c[2] >= first]
+        newest = on_disk[-1][2] if on_disk else None
+        rows = [e for e in snap.history if newest is None or e.step > newest]
+        if not rows:
+            return kept
+        if len(kept) >= MAX_HISTORY_CHUNKS:
+            rows, kept = snap.history, []
+        lo, hi = rows[0].step, rows[-1].step
+        name = history_chunk_name(snap.device_id, snap.created_ns, lo, hi)
+        folder = os.path.join(self.state_dir, "snapshots")
+        _atomic_write(
+            os.path.join(folder, name),
+            encode_history(rows),
+            self.policy != "never",
+            "history chunk",
+        )
+        return [*kept, (name, lo, hi)]
+
+    def _remove_chunks(self, chunks: list[tuple[str, int, int]]) -> None:
+        folder = os.path.join(self.state_dir, "snapshots")
+        for name, _, _ in chunks:
+            try:
+                os.remove(os.path.join(folder, name))
+            except FileNotFoundError:
+                pass
 
     def _covered(self, device_id: str, incarnation: int, seq: int) -> bool:
         if seq == _DELETE_SEQ:
@@ -928,6 +1099,8 @@ class StateStore:
                     os.remove(_snapshot_path(self.state_dir, device_id))
                 except FileNotFoundError:
                     pass
+                with self._history_lock:
+                    self._remove_chunks(self._history.pop(device_id, (0, []))[1])
             del self._doomed[device_id]
         removed = 0
         for shard in self._shards:

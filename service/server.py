@@ -162,7 +162,7 @@ class Service:
                 for sub in ("wal", "snapshots"):
                     folder = os.path.join(state, sub)
                     for name in os.listdir(folder):
-                        if name.endswith((".log", ".snap")):
+                        if name.endswith((".log", ".snap", ".hist")):
                             fd = os.open(os.path.join(folder, name), os.O_RDONLY)
                             try:
                                 os.fsync(fd)

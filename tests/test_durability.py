@@ -280,6 +280,107 @@ def test_snapshot_codec_round_trip_and_checks(scans):
         restore_device(Device("y", snap.config, 10, auto=True), snap)
 
 
+def chunk_files(path) -> list[str]:
+    return sorted(p.name for p in Path(path, "snapshots").glob("*.hist"))
+
+
+def stepped_device(store, scans, n_steps, history, snapshot_at=()):
+    """A logged device stepped ``n_steps`` times, snapshotted after each step in
+    ``snapshot_at``; the live device."""
+    device = Device("d", CONFIG, history, auto=False)
+    store.log_create("d", CONFIG, auto=False, created_ns=device.created_ns)
+    stepper = NumpyBatchStepper(CONFIG)
+    for k in range(n_steps):
+        s = scans[k % len(scans)]
+        raw = make_batch("d", k + 1, s.ue_xy, s.detections, 1 + k)
+        store.log_batch("d", raw.seq, raw.SerializeToString())
+        step(device, stepper, raw)
+        if k + 1 in snapshot_at:
+            assert store.write_snapshot(capture_device(device))
+    return device
+
+
+def restored(path, history) -> tuple[Device, durability.Recovery]:
+    rec = recover(path)
+    (dev,) = rec.devices
+    device = Device("d", dev.config, history, auto=dev.auto_created)
+    restore_device(device, dev.snapshot)
+    stepper = NumpyBatchStepper(dev.config)
+    for raw in dev.batches:
+        step(device, stepper, raw)
+    return device, rec
+
+
+def test_snapshots_write_only_new_history_rows_as_chunks(tmp_path, scans):
+    store, _ = open_store(tmp_path)
+    live = stepped_device(store, scans, 40, history=25, snapshot_at=(5, 12, 30))
+    names = chunk_files(tmp_path)
+    # steps 0-4, 5-11, 12-29: the first is wholly older than the 25-step history at step 30
+    ranges = sorted(tuple(int(x) for x in n.rsplit(".", 2)[1].split("-")) for n in names)
+    assert ranges == [(5, 11), (12, 29)]
+    for name, (lo, hi) in zip(names, ranges, strict=True):  # zero-padded: sorted by step
+        rows = durability.decode_history((tmp_path / "snapshots" / name).read_bytes())
+        assert [e.step for e in rows] == list(range(lo, hi + 1))  # each row written once
+    store.close()
+    device, rec = restored(tmp_path, 25)
+    assert rec.problems == [] and rec.devices[0].snapshot.last_seq == 30
+    assert_same_device(live, device)
+
+
+def test_many_small_snapshots_merge_their_chunks(tmp_path, scans):
+    store, _ = open_store(tmp_path)
+    every = tuple(range(1, 31))
+    live = stepped_device(store, scans, 30, history=100, snapshot_at=every)
+    assert 1 <= len(chunk_files(tmp_path)) <= durability.MAX_HISTORY_CHUNKS
+    store.close()
+    device, rec = restored(tmp_path, 100)
+    assert rec.problems == [] and rec.devices[0].batches == []
+    assert_same_device(live, device)
+
+
+def test_a_chunk_without_its_snapshot_is_removed_at_recovery(tmp_path, scans):
+    store, _ = open_store(tmp_path)
+    live = stepped_device(store, scans, 12, history=50, snapshot_at=(8,))
+    before = chunk_files(tmp_path)
+    # a crash after writing the next chunk, before the snapshot naming it was renamed
+    store._history_chunks(capture_device(live), store._history["d"][1])
+    assert len(chunk_files(tmp_path)) == len(before) + 1
+    store.close()
+    device, rec = restored(tmp_path, 50)
+    assert rec.problems == [] and chunk_files(tmp_path) == before
+    assert [b.seq for b in rec.devices[0].batches] == [9, 10, 11, 12]
+    assert_same_device(live, device)
+
+
+def test_a_corrupt_chunk_is_reported_and_its_rows_left_out(tmp_path, scans):
+    store, _ = open_store(tmp_path)
+    live = stepped_device(store, scans, 20, history=50, snapshot_at=(6, 20))
+    store.close()
+    first = min(chunk_files(tmp_path))  # steps 0-5
+    path = tmp_path / "snapshots" / first
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 1
+    path.write_bytes(bytes(data))
+    device, rec = restored(tmp_path, 50)
+    (problem,) = rec.problems
+    assert first in problem and "unreadable history chunk" in problem and "0..5" in problem
+    assert (tmp_path / "snapshots" / (first + ".corrupt")).exists()
+    assert [e.step for e in device.history] == list(range(6, 20))
+    np.testing.assert_array_equal(device.filter.mixture.means, live.filter.mixture.means)
+    assert device.snapshot.steps == live.snapshot.steps
+
+
+def test_a_deleted_device_loses_its_chunks(tmp_path, scans):
+    store, _ = open_store(tmp_path)
+    stepped_device(store, scans, 6, history=50, snapshot_at=(3, 6))
+    assert chunk_files(tmp_path)
+    store.log_delete("d")
+    assert store.compact() >= 1
+    assert chunk_files(tmp_path) == [] and not (tmp_path / "snapshots" / "d.snap").exists()
+    store.close()
+    assert recover(tmp_path).devices == []
+
+
 def test_leftover_temp_snapshot_is_ignored(tmp_path, scans):
     store, _ = open_store(tmp_path)
     device = Device("d", CONFIG, 100, auto=False)
