@@ -142,8 +142,8 @@ _HELP = {
     "fsync": "with --state-dir: always (fsync per record, shared by concurrent ones), "
     "interval (group commit every --fsync-interval-ms) or never (page cache only)",
     "fsync_interval_ms": "with --fsync interval: at most one fsync per WAL shard per this many ms",
-    "snapshot_interval_s": "with --state-dir: snapshot changed devices and compact the log "
-    "every this many seconds",
+    "snapshot_interval_s": "with --state-dir: snapshot every changed device about once per this "
+    "many seconds (spread over the interval) and compact the log once per interval",
     "tokens_file": "JSON tokens file (operator and per-device tokens); unset: no "
     "authorisation (docs/operations.md)",
     "tls_cert": "PEM server certificate (with --tls-key): serve gRPC over TLS",

@@ -126,6 +126,7 @@ class Device:
         self.watchers: set[asyncio.Event] = set()
         self.last_ticket: tuple[int, int] | None = None  # its latest WAL record (durable state)
         self.snapshot_steps = -1  # filter steps of its latest written snapshot
+        self.snapshot_time = 0.0  # time.monotonic() when it was written
         self._full_cache: tuple[int, types_pb2.DeviceMap] | None = None
 
     # -- worker thread -------------------------------------------------------------------

@@ -29,6 +29,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Sequence
 
 import grpc
@@ -56,6 +57,11 @@ log = logging.getLogger("radarmap.service")
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["MappingService"].full_name
 SNAPSHOT_SLICE_DEVICES = 64  # devices captured per step-worker job (a step waits for one)
+SNAPSHOT_TICKS = 30
+"""Rounds per snapshot interval: each round snapshots 1/SNAPSHOT_TICKS of the devices (those
+snapshotted longest ago), so that snapshot work is spread over the interval instead of
+stalling the step worker once per interval (a latency spike that grows with the fleet)."""
+SNAPSHOT_MIN_TICK_S = 0.05
 
 
 class Service:
@@ -223,8 +229,11 @@ class Service:
         assert self.loop is not None
         self.loop.create_task(not_serving())
 
-    async def snapshot_now(self, every: bool = False) -> int:
-        """Snapshot the devices that changed since their last snapshot (``every``: all), then
+    async def snapshot_now(
+        self, every: bool = False, limit: int | None = None, compact: bool = True
+    ) -> int:
+        """Snapshot the devices that changed since their last snapshot (``every``: all;
+        ``limit``: at most that many, those snapshotted longest ago first), then (``compact``)
         compact the log; the number of snapshots written. Call on the loop while the step
         worker runs: captures run on it, between steps, ``SNAPSHOT_SLICE_DEVICES`` devices at a
         time, so that a step waits for at most one slice (each device's capture is consistent;
@@ -234,6 +243,8 @@ class Service:
             return 0
         loop = asyncio.get_running_loop()
         changed = [d for d in core.devices.values() if every or d.filter.steps != d.snapshot_steps]
+        if limit is not None:
+            changed = sorted(changed, key=lambda d: d.snapshot_time)[:limit]
         written = 0
         for lo in range(0, len(changed), SNAPSHOT_SLICE_DEVICES):
             part = changed[lo : lo + SNAPSHOT_SLICE_DEVICES]
@@ -241,7 +252,8 @@ class Service:
                 core._executor, lambda part=part: [(d, capture_device(d)) for d in part]
             )
             written += await loop.run_in_executor(None, self._write_snapshots, snaps, False)
-        await loop.run_in_executor(None, self._write_snapshots, [], True)
+        if compact:
+            await loop.run_in_executor(None, self._write_snapshots, [], True)
         return written
 
     def _write_snapshots(self, snaps, compact: bool = True) -> int:
@@ -251,16 +263,24 @@ class Service:
         for device, snap in snaps:
             if self.store.write_snapshot(snap):
                 device.snapshot_steps = snap.filter.steps
+                device.snapshot_time = time.monotonic()
                 written += 1
         if compact:
             self.store.compact()
         return written
 
     async def _snapshot_loop(self) -> None:
+        """Every changed device about once per ``snapshot_interval_s``, spread over the
+        interval in ``SNAPSHOT_TICKS`` rounds; the log compacted once per interval."""
+        interval = self.cfg.snapshot_interval_s
+        ticks = max(1, min(SNAPSHOT_TICKS, int(interval / SNAPSHOT_MIN_TICK_S)))
+        k = 0
         while True:
-            await asyncio.sleep(self.cfg.snapshot_interval_s)
+            await asyncio.sleep(interval / ticks)
+            k += 1
             try:
-                written = await self.snapshot_now()
+                limit = -(-len(self.core.devices) // ticks)
+                written = await self.snapshot_now(limit=limit, compact=k % ticks == 0)
                 log.debug("snapshots written", extra={"devices": written})
             except DurabilityError as exc:  # the log still holds everything: retry later
                 log.error(

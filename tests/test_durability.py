@@ -599,3 +599,54 @@ def test_snapshots_of_many_devices_are_captured_in_slices_and_restore_every_devi
     finally:
         svc.stop()
     assert after == before
+
+
+def test_rolling_snapshots_take_the_devices_snapshotted_longest_ago_first(tmp_path, scans):
+    """The snapshot loop's rounds (``snapshot_now(limit=...)``): each takes the changed devices
+    whose snapshot is oldest, so successive rounds cover every device once before any twice."""
+    from radarmap.service.config import ServiceConfig
+    from radarmap.service.server import ServiceThread
+    from radarmap_client import RadarmapClient
+
+    cfg = ServiceConfig(
+        grpc_address="127.0.0.1:0",
+        zenoh_mode="off",
+        state_dir=str(tmp_path),
+        log_level="ERROR",
+        snapshot_interval_s=3600.0,  # no round of its own during the test
+    )
+    ids = [f"roll-{i}" for i in range(10)]
+    svc = ServiceThread(cfg).start()
+    try:
+        with RadarmapClient(svc.target, timeout_s=30) as c:
+
+            def push_and_wait(device_ids: list[str], seq: int) -> None:
+                for i, d in enumerate(device_ids):
+                    s = scans[i]
+                    c.push(make_batch(d, seq, s.ue_xy, s.detections))
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline:
+                    steps = {d.device_id: d.steps for d in c.list_devices().devices}
+                    if all(steps[d] == seq for d in device_ids):
+                        return
+                    time.sleep(0.02)
+
+            push_and_wait(ids, 1)
+            loop = svc.service.loop
+
+            def round_(limit: int) -> set[str]:
+                before = {d: svc.core.devices[d].snapshot_time for d in ids}
+                n = asyncio.run_coroutine_threadsafe(
+                    svc.service.snapshot_now(limit=limit, compact=False), loop
+                ).result(60)
+                taken = {d for d in ids if svc.core.devices[d].snapshot_time != before[d]}
+                assert len(taken) == n
+                return taken
+
+            rounds = [round_(4), round_(4), round_(4), round_(4)]
+            assert [len(r) for r in rounds] == [4, 4, 2, 0]
+            assert set().union(*rounds) == set(ids)
+            push_and_wait([ids[0], ids[9]], 2)  # changed again: the only candidates
+            assert round_(1) | round_(1) == {ids[0], ids[9]}
+    finally:
+        svc.stop()
