@@ -39,7 +39,7 @@ __all__ = [
 
 PROFILE_BLOCK = 128
 """Threads per ``range_profile`` block."""
-PROFILE_BINS = 8
+PROFILE_BINS = 16
 """Range bins per ``range_profile`` block (one block per beam and ``PROFILE_BINS`` bins)."""
 
 

@@ -14,9 +14,9 @@ module docstring of :mod:`radarmap.radar.detection`):
 * ``rank_candidates``: the ``max_candidates`` strongest, ordered as the stable numpy sort
   (rank = number of stronger candidates, ties by row-major index).
 * ``zoom_dft``: every zoom DFT ``r_b(kappa) = sum_n w_n Hhat[b, n] e^{j 2 pi n kappa / (P N)}
-  / sum_n w_n`` (range refinement, angle fit, leakage profiles) as ``(request, chunk)`` threads:
-  exact phase at the chunk start, rotation recurrence inside (error ``~chunk * eps``), partial
-  sums added atomically.
+  / sum_n w_n`` (range refinement, angle fit, leakage profiles), one block per request, lanes
+  over the subcarriers (coalesced): exact phase at each lane's first subcarrier, rotation
+  recurrence after it (``N / ZOOM_BLOCK`` steps, error ``~13 eps``), a tile sum of the lanes.
 * ``range_requests`` / ``range_finish`` (step 4) per candidate and ``angle_finish`` (step 5,
   with the two-way patterns ``|f_{b+j}^H a(phi_b + g)|^2`` tabulated once) one block per
   candidate, lanes over the angle grid.
@@ -32,6 +32,9 @@ module docstring of :mod:`radarmap.radar.detection`):
   by Cholesky; ``leak_metric``: per block of ``ATOM_CHUNK`` pair atoms the maximum and its
   first atom by tile reductions, ``leak_argmax``: the same over the blocks; ``leak_decide``);
   after round ``k`` the first ``k`` decisions are final, and the rounds stop when nothing changed.
+  ``LEAK_ROUNDS`` rounds are enqueued per read-back, each behind ``leak_gate`` (a round after
+  one that changed nothing returns at once), so a sweep needing up to ``LEAK_ROUNDS`` rounds
+  costs one read-back. ``leak_q`` (``S^T p``) is one block per detection pair.
 * ``ghosts_pack``: ghost suppression per detection and the packed rows read back.
 
 Covariances (step 6) are evaluated on the host from the read-back SNRs, as in numpy.
@@ -56,8 +59,8 @@ from radarmap.radar.detection import Detections, Detector, DetectorConfig
 __all__ = ["DeviceDetector"]
 
 F = wp.float64
-CHUNK = 128
-"""Subcarriers per zoom-DFT thread."""
+ZOOM_BLOCK = 256
+"""Threads per ``zoom_dft`` block (one block per request)."""
 GROUP = 8
 """Detections per ``leak_project`` thread (atoms read once per group)."""
 ATOM_CHUNK = 1024
@@ -65,6 +68,10 @@ ATOM_CHUNK = 1024
 METRIC_BLOCK = 256
 """Threads per ``leak_metric`` block (``leak_argmax``: ``ARGMAX_BLOCK``)."""
 ARGMAX_BLOCK = 64
+Q_BLOCK = 64
+"""Threads per ``leak_q`` block (one block per detection pair, lanes over the beams)."""
+LEAK_ROUNDS = 4
+"""Leakage rounds enqueued per read-back (a round after convergence returns at once)."""
 CANDIDATE_BLOCK = 64
 """Threads per ``angle_finish`` / ``mask_accept`` block (one block per candidate)."""
 N_ELEM = 16
@@ -250,23 +257,25 @@ def zoom_dft(
     req_kappa: wp.array(dtype=F),
     out: wp.array(dtype=wp.vec2d),
 ):
-    """``out[q] += sum_{n in chunk c} w_n Hhat[row_q, n] e^{j 2 pi n kappa_q / (P N)} / sum w``
-    (``out`` zeroed before)."""
-    q, c = wp.tid()
+    """``out[q] = sum_n w_n Hhat[row_q, n] e^{j 2 pi n kappa_q / (P N)} / sum w``, one block
+    per request ``q`` (zero where ``row_q < 0``): lane ``l`` sums ``n = l + k * block_dim``
+    (coalesced loads; exact phase at ``n = l``, then rotation by ``theta * block_dim``), a
+    tile sum adds the lanes."""
+    q, lane = wp.tid()
     row = req_row[q]
     if row < 0:
+        if lane == 0:
+            out[q] = wp.vec2d(F(0.0), F(0.0))
         return
-    n0 = c * CHUNK
-    n1 = wp.min(n0 + CHUNK, h.shape[1])
     theta = TWO_PI * req_kappa[q] / n_fft
-    ph = theta * F(n0)
-    cr = wp.cos(ph)
-    ci = wp.sin(ph)
-    sr = wp.cos(theta)
-    si = wp.sin(theta)
+    step = theta * F(wp.block_dim())
+    cr = wp.cos(theta * F(lane))
+    ci = wp.sin(theta * F(lane))
+    sr = wp.cos(step)
+    si = wp.sin(step)
     acc_re = F(0.0)
     acc_im = F(0.0)
-    for n in range(n0, n1):
+    for n in range(lane, h.shape[1], wp.block_dim()):
         hv = h[row, n]
         a = F(hv[0]) * w[n]
         bi = F(hv[1]) * w[n]
@@ -275,7 +284,10 @@ def zoom_dft(
         t = cr * sr - ci * si
         ci = cr * si + ci * sr
         cr = t
-    wp.atomic_add(out, q, wp.vec2d(acc_re / wsum, acc_im / wsum))
+    total_re = wp.tile_sum(wp.tile(acc_re))[0]
+    total_im = wp.tile_sum(wp.tile(acc_im))[0]
+    if lane == 0:
+        out[q] = wp.vec2d(total_re / wsum, total_im / wsum)
 
 
 @wp.kernel(enable_backward=False)
@@ -559,16 +571,23 @@ def leak_q(
     n_det: wp.array(dtype=wp.int32),
     q: wp.array2d(dtype=wp.vec2d),
 ):
-    """``q[d, a] = s_a^T p_d`` (symmetric atom of detection ``a`` against profile ``d``)."""
-    d, a = wp.tid()
+    """``q[d, a] = s_a^T p_d`` (symmetric atom of detection ``a`` against profile ``d``), one
+    block per ``(d, a)``, lanes over the beams and a tile sum."""
+    d, a, lane = wp.tid()
     if d >= n_det[0] or a >= n_det[0]:
         return
     n_b = sym.shape[0]
     c = col[a]
-    acc = wp.vec2d(F(0.0), F(0.0))
-    for b in range(n_b):
-        acc += sym[b, c] * prof[d * n_b + b]
-    q[d, a] = acc
+    acc_re = F(0.0)
+    acc_im = F(0.0)
+    for b in range(lane, n_b, wp.block_dim()):
+        v = sym[b, c] * prof[d * n_b + b]
+        acc_re += v[0]
+        acc_im += v[1]
+    total_re = wp.tile_sum(wp.tile(acc_re))[0]
+    total_im = wp.tile_sum(wp.tile(acc_im))[0]
+    if lane == 0:
+        q[d, a] = wp.vec2d(total_re, total_im)
 
 
 @wp.kernel(enable_backward=False)
@@ -629,6 +648,24 @@ def leak_project(
 
 
 @wp.kernel(enable_backward=False)
+def leak_gate(
+    n_det: wp.array(dtype=wp.int32),
+    changed: wp.array(dtype=wp.int32),
+    go: wp.array(dtype=wp.int32),
+    rounds: wp.array(dtype=wp.int32),
+):
+    """Before a leakage round (one thread): it runs (``go``) only while the previous round
+    changed a decision (the first one: whenever there are detections); counts the rounds run
+    and clears ``changed`` for this round's ``leak_decide``."""
+    if changed[0] != 0 and n_det[0] > 0:
+        go[0] = 1
+        rounds[0] += 1
+    else:
+        go[0] = 0
+    changed[0] = 0
+
+
+@wp.kernel(enable_backward=False)
 def leak_basis(
     keep: wp.array(dtype=wp.int32),
     kl: wp.array(dtype=F),
@@ -643,15 +680,13 @@ def leak_basis(
     ginv: wp.array3d(dtype=F),
     own_metric: wp.array(dtype=F),
     n_det: wp.array(dtype=wp.int32),
-    changed: wp.array(dtype=wp.int32),
+    go: wp.array(dtype=wp.int32),
 ):
     """Leakage round, per detection: the basis ``S`` of accepted stronger detections within
     ``leakage_context_bins``, ``coef = (S^T S)^{-1} S^T p``, ``(S^T S)^{-1}`` and the own
     metric ``|own_r . r0|^2 / own_r . own_r`` (``own_r . r0 = own . p - own^T S coef``)."""
     d = wp.tid()
-    if d == 0:
-        changed[0] = 0
-    if d >= n_det[0]:
+    if go[0] == 0 or d >= n_det[0]:
         return
     k = wp.int32(0)
     for a in range(d):
@@ -687,6 +722,7 @@ def leak_metric(
     asym: wp.array2d(dtype=F),
     norms: wp.array(dtype=F),
     n_det: wp.array(dtype=wp.int32),
+    go: wp.array(dtype=wp.int32),
     part_val: wp.array2d(dtype=F),
     part_idx: wp.array2d(dtype=wp.int32),
 ):
@@ -694,7 +730,7 @@ def leak_metric(
     (|atom|^2 - a_S^T (S^T S)^{-1} a_S)`` with ``atom . r0 = Ap - As coef``; the chunk's
     maximum and its first atom (``_block_argmax``)."""
     d, c, lane = wp.tid()
-    if d >= n_det[0]:
+    if go[0] == 0 or d >= n_det[0]:
         return
     k = nk[d]
     n_atoms = norms.shape[0]
@@ -724,6 +760,7 @@ def leak_argmax(
     part_val: wp.array2d(dtype=F),
     part_idx: wp.array2d(dtype=wp.int32),
     n_det: wp.array(dtype=wp.int32),
+    go: wp.array(dtype=wp.int32),
     n_atoms: int,
     best_val: wp.array(dtype=F),
     best_idx: wp.array(dtype=wp.int32),
@@ -731,7 +768,7 @@ def leak_argmax(
     """Leakage round, one block per detection: ``np.argmax`` over the chunk maxima (the first
     atom reaching the maximum)."""
     d, lane = wp.tid()
-    if d >= n_det[0]:
+    if go[0] == 0 or d >= n_det[0]:
         return
     best = F(-1.0)
     best_p = n_atoms
@@ -769,6 +806,7 @@ def leak_decide(
     chol1: wp.array3d(dtype=F),
     x1: wp.array2d(dtype=wp.vec2d),
     n_det: wp.array(dtype=wp.int32),
+    go: wp.array(dtype=wp.int32),
     keep_new: wp.array(dtype=wp.int32),
     changed: wp.array(dtype=wp.int32),
 ):
@@ -776,7 +814,7 @@ def leak_decide(
     beam +-1; dropped when ``metric[best] > leakage_margin * own_metric`` and
     ``|r1|^2 < leakage_peak_fraction |r0|^2`` there (``margins`` = (margin, fraction))."""
     d = wp.tid()
-    if d >= n_det[0]:
+    if go[0] == 0 or d >= n_det[0]:
         return
     k = nk[d]
     best = best_idx[d]
@@ -818,6 +856,7 @@ def ghosts_pack(
     keep: wp.array(dtype=wp.int32),
     count: wp.array(dtype=wp.int32),
     changed: wp.array(dtype=wp.int32),
+    rounds: wp.array(dtype=wp.int32),
     ghosts: int,
     bin_m: F,
     noise_var: F,
@@ -826,12 +865,14 @@ def ghosts_pack(
 ):
     """Ghost suppression (a stronger detection within ``shadow_angle`` nearer by more than
     ``shadow_gap``) among the kept detections, and the packed row read back; the last row of
-    ``out`` holds the status ``(n_det, changed)`` (the only values the host waits for)."""
+    ``out`` holds the status ``(n_det, changed, leakage rounds run)`` (the only values the host
+    waits for)."""
     d = wp.tid()
     n_det = count[0]
     if d == 0:
         out[out.shape[0] - 1, 0] = F(n_det)
         out[out.shape[0] - 1, 1] = F(changed[0])
+        out[out.shape[0] - 1, 2] = F(rounds[0])
     if d >= n_det:
         return
     rng = det[d, 0] * bin_m
@@ -873,7 +914,6 @@ class DeviceDetector:
         ref, cfg, dev = self.reference, self.config, device
         n_b, n_k, n_sub = len(ref.beams), radar.n_bins, radar.n_subcarriers
         self._n_fit = 2 * cfg.fit_halfwidth_beams + 1
-        self._n_chunks = -(-n_sub // CHUNK)
         j = np.arange(-cfg.fit_halfwidth_beams, cfg.fit_halfwidth_beams + 1)
         step = 2 * np.pi / n_b
         grid = np.linspace(-step, step, 2 * round(np.rad2deg(step) / 0.05) + 1)
@@ -948,6 +988,8 @@ class DeviceDetector:
             "keep0": z(d_max, dtype=i32),
             "keep1": z(d_max, dtype=i32),
             "changed": z(1, dtype=i32),
+            "go": z(1, dtype=i32),
+            "rounds": z(1, dtype=i32),
             "out": z((d_max + 1, PACK), dtype=F),
         }
         for name, size in (("r", 3 * c_max), ("a", self._n_fit * c_max), ("l", d_max * n_b)):
@@ -973,10 +1015,9 @@ class DeviceDetector:
         """Enqueue the zoom DFTs of the request buffers ``row_<name>`` / ``kap_<name>``."""
         b, ref = self._b, self.reference
         out = b[f"zoom_{name}"]
-        out.zero_()
-        wp.launch(
+        wp.launch_tiled(
             zoom_dft,
-            dim=(out.shape[0], self._n_chunks),
+            dim=out.shape[0],
             inputs=[
                 h,
                 self._t["w"],
@@ -986,6 +1027,7 @@ class DeviceDetector:
                 b[f"kap_{name}"],
                 out,
             ],
+            block_dim=ZOOM_BLOCK,
             device=self.device,
         )
         return out
@@ -1015,21 +1057,22 @@ class DeviceDetector:
     def detect(self, h: wp.array, r: wp.array) -> Detections:
         """Detections from ``Hhat`` ``(B, N)`` and ``r`` ``(B, K)`` (``vec2f``/``vec2d`` device
         arrays, e.g. from :func:`radarmap.kernels.correlation.correlate_on_device`); the same
-        as ``reference.detect``. Every step up to the first leakage round and the packed rows
-        is enqueued at once (a CUDA graph on CUDA); one read-back of the rows and the status;
-        further leakage rounds only while the previous one changed a decision."""
+        as ``reference.detect``. Every step up to the first ``LEAK_ROUNDS`` leakage rounds and
+        the packed rows is enqueued at once (a CUDA graph on CUDA); one read-back of the rows
+        and the status; ``LEAK_ROUNDS`` more rounds per read-back only while the last round
+        changed a decision."""
         radar, cfg = self.radar, self.config
         ref, leakage = self.reference, cfg.leakage_suppression
         key = ("front", h.ptr, r.ptr, h.dtype, r.dtype, h.shape, r.shape)
         self._replay(key, lambda: self._enqueue_front(h, r))
         rows = self._read_out()
         n_det = int(rows[-1, 0])
-        self.rounds = int(leakage and n_det > 0)
+        self.rounds = int(rows[-1, 2])
         while leakage and rows[-1, 1] != 0 and self.rounds <= n_det:
-            self.rounds += 1
-            parity = (self.rounds - 1) % 2
-            self._replay(("round", parity), functools.partial(self._enqueue_round, parity))
+            parity = self.rounds % 2
+            self._replay(("rounds", parity), functools.partial(self._enqueue_rounds, parity))
             rows = self._read_out()
+            self.rounds = int(rows[-1, 2])
         if n_det == 0:
             return Detections.empty()
         rows = rows[:n_det].copy()
@@ -1046,7 +1089,7 @@ class DeviceDetector:
         return dets.select(rows[:, 6] > 0.5)
 
     def _enqueue_front(self, h: wp.array, r: wp.array) -> None:
-        """Steps 1-7, the leakage projections, the first leakage round and ``ghosts_pack``
+        """Steps 1-7, the leakage projections, the first leakage rounds and ``ghosts_pack``
         (sized by ``max_candidates`` / ``max_detections``; no host synchronisation)."""
         radar, cfg, dev, t, b = self.radar, self.config, self.device, self._t, self._b
         ref = self.reference
@@ -1054,7 +1097,8 @@ class DeviceDetector:
         c_max = cfg.max_candidates
         thr = radar.profile_noise_var * 10.0 ** (cfg.snr_threshold_db / 10.0)
         b["count"].zero_()
-        b["changed"].zero_()
+        b["rounds"].zero_()
+        b["changed"].fill_(int(cfg.leakage_suppression))  # the first round runs (leak_gate)
         b["keep0"].fill_(1)
         wp.launch(
             peaks,
@@ -1163,7 +1207,7 @@ class DeviceDetector:
         )
         if cfg.leakage_suppression:
             self._enqueue_projections(h)
-            self._enqueue_round(0)
+            self._enqueue_rounds(0)
         else:
             self._enqueue_pack(b["keep0"])
 
@@ -1188,10 +1232,11 @@ class DeviceDetector:
             device=dev,
         )
         prof = self._zoom(h, "l")
-        wp.launch(
+        wp.launch_tiled(
             leak_q,
             dim=(d_max, d_max),
             inputs=[prof, t["sym"], b["col"], b["n_det"], b["q"]],
+            block_dim=Q_BLOCK,
             device=dev,
         )
         n_groups = b["group"].shape[0]
@@ -1208,12 +1253,27 @@ class DeviceDetector:
             device=dev,
         )
 
+    def _enqueue_rounds(self, parity: int) -> None:
+        """``LEAK_ROUNDS`` Jacobi rounds of *Leakage* from ``keep<parity>`` on, then
+        ``ghosts_pack`` of the last flags. A round after one that changed nothing returns at
+        once (``leak_gate``); the flags are then equal in both buffers, so the pack reads the
+        right ones whichever round changed last."""
+        for k in range(LEAK_ROUNDS):
+            self._enqueue_round((parity + k) % 2)
+        self._enqueue_pack(self._b[f"keep{(parity + LEAK_ROUNDS) % 2}"])
+
     def _enqueue_round(self, parity: int) -> None:
-        """One Jacobi round of *Leakage* from ``keep<parity>`` into ``keep<1 - parity>``, then
-        ``ghosts_pack`` of the new flags."""
+        """One Jacobi round of *Leakage* from ``keep<parity>`` into ``keep<1 - parity>``, run
+        only where ``leak_gate`` lets it."""
         cfg, dev, t, b = self.config, self.device, self._t, self._b
         d_max = cfg.max_detections
         keep_old, keep_new = b[f"keep{parity}"], b[f"keep{1 - parity}"]
+        wp.launch(
+            leak_gate,
+            dim=1,
+            inputs=[b["n_det"], b["changed"], b["go"], b["rounds"]],
+            device=dev,
+        )
         wp.launch(
             leak_basis,
             dim=d_max,
@@ -1231,7 +1291,7 @@ class DeviceDetector:
                 b["ginv"],
                 b["own_metric"],
                 b["n_det"],
-                b["changed"],
+                b["go"],
             ],
             device=dev,
         )
@@ -1247,6 +1307,7 @@ class DeviceDetector:
                 b["asym"],
                 t["norms"],
                 b["n_det"],
+                b["go"],
                 b["part_val"],
                 b["part_idx"],
             ],
@@ -1260,6 +1321,7 @@ class DeviceDetector:
                 b["part_val"],
                 b["part_idx"],
                 b["n_det"],
+                b["go"],
                 self._n_atoms,
                 b["best_val"],
                 b["best_idx"],
@@ -1292,12 +1354,12 @@ class DeviceDetector:
                 b["chol1"],
                 b["x1"],
                 b["n_det"],
+                b["go"],
                 keep_new,
                 b["changed"],
             ],
             device=dev,
         )
-        self._enqueue_pack(keep_new)
 
     def _enqueue_pack(self, keep: wp.array) -> None:
         """``ghosts_pack`` of the detections with the flags ``keep`` into ``out``."""
@@ -1310,6 +1372,7 @@ class DeviceDetector:
                 keep,
                 b["n_det"],
                 b["changed"],
+                b["rounds"],
                 int(cfg.ghost_suppression),
                 F(radar.bin_m),
                 F(radar.profile_noise_var),

@@ -14,6 +14,7 @@ import pytest
 import warp as wp
 
 from radarmap.geometry import wrap_angle
+from radarmap.kernels import detection as detection_kernels
 from radarmap.kernels.correlation import correlate_on_device
 from radarmap.kernels.detection import (
     ARGMAX_BLOCK,
@@ -101,7 +102,10 @@ def test_multi_echo_close_pairs_and_leakage(monkeypatch, lanes):
     assert len(leaky) > len(ref) >= 4  # the leakage step dropped something, the walls stay
 
 
-def test_raytraced_corridor_full_size_sweep():
+@pytest.mark.parametrize("rounds_per_read", [1, detection_kernels.LEAK_ROUNDS])
+def test_raytraced_corridor_full_size_sweep(monkeypatch, rounds_per_read):
+    # 1: every leakage round after the first graph is a follow-up graph with its own read-back
+    monkeypatch.setattr(detection_kernels, "LEAK_ROUNDS", rounds_per_read)
     scenario = load_scenario("corridor")
     paths = trace(scenario, scenario.ue_positions(1.0)[3])
     assert paths.bounces.max() >= 2
@@ -169,24 +173,31 @@ def test_leak_argmax_takes_the_first_maximum(monkeypatch, lanes):
     idx = np.arange(n_parts)[None, :] * ATOM_CHUNK + rng.integers(0, ATOM_CHUNK, (n_d, n_parts))
     best_val = wp.full(n_d, -7.0, dtype=wp.float64, device="cpu")
     best_idx = wp.full(n_d, -7, dtype=wp.int32, device="cpu")
-    wp.launch_tiled(
-        leak_argmax,
-        dim=n_d,
-        inputs=[
-            wp.array(val, dtype=wp.float64, device="cpu"),
-            wp.array(idx, dtype=wp.int32, device="cpu"),
-            wp.array([n_d - 1], dtype=wp.int32, device="cpu"),
-            n_atoms,
-            best_val,
-            best_idx,
-        ],
-        block_dim=ARGMAX_BLOCK,
-        device="cpu",
-    )
+
+    def launch(values: np.ndarray, go: int) -> None:
+        wp.launch_tiled(
+            leak_argmax,
+            dim=n_d,
+            inputs=[
+                wp.array(values, dtype=wp.float64, device="cpu"),
+                wp.array(idx, dtype=wp.int32, device="cpu"),
+                wp.array([n_d - 1], dtype=wp.int32, device="cpu"),
+                wp.array([go], dtype=wp.int32, device="cpu"),
+                n_atoms,
+                best_val,
+                best_idx,
+            ],
+            block_dim=ARGMAX_BLOCK,
+            device="cpu",
+        )
+
+    launch(val, go=1)
     first = np.argmax(val, axis=1)
     np.testing.assert_array_equal(best_val.numpy()[:-1], val.max(axis=1)[:-1])
     np.testing.assert_array_equal(best_idx.numpy()[:-1], idx[np.arange(n_d), first][:-1])
     assert best_val.numpy()[-1] == -7.0 and best_idx.numpy()[-1] == -7
+    launch(val + 100.0, go=0)  # a round after convergence (leak_gate): nothing written
+    np.testing.assert_array_equal(best_val.numpy()[:-1], val.max(axis=1)[:-1])
 
 
 @pytest.mark.parametrize("n_det", [1, GROUP + 3])
