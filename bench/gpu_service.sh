@@ -6,11 +6,16 @@
 # one generator process per 500 UEs. Usage there, after Warp and the wheels (.whl: eclipse-zenoh,
 # grpcio, grpcio-health-checking, grpcio-reflection, protobuf) are installed in /tmp/site:
 #   DEVICES="200 300 400 500 1000" bash bench/gpu_service.sh
+# LINGER_MS / MIN_DEVICES (default 10 / 256) set the step loop's micro-batching: a Warp step
+# costs ~5 ms whatever its size, so the GPU backend wants fewer, larger steps than the CPU
+# default (2 ms / 64 devices).
 set -uo pipefail
 export PYTHONPATH=/tmp/site:.${PYTHONPATH:+:$PYTHONPATH}
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-out/gpu}
 DURATION=${DURATION:-20}
+LINGER_MS=${LINGER_MS:-10}
+MIN_DEVICES=${MIN_DEVICES:-256}
 mkdir -p "$OUT"
 # compiles and caches the CUDA kernels, so that no timed run pays for it
 python3 bench/bench_service.py zenoh --backend warp --devices 20 --rate 10 --duration 3 \
@@ -18,7 +23,8 @@ python3 bench/bench_service.py zenoh --backend warp --devices 20 --rate 10 --dur
 for N in ${DEVICES:-200 300 400 500 1000}; do
   G=$(( (N + 499) / 500 ))
   python3 bench/bench_service.py zenoh --backend warp --devices "$N" --rate 10 --detections 30 \
-    --duration "$DURATION" --generators "$G" > "$OUT/service_warp_$N.json" || exit 1
+    --duration "$DURATION" --generators "$G" --linger-ms "$LINGER_MS" \
+    --min-devices "$MIN_DEVICES" > "$OUT/service_warp_$N.json" || exit 1
 done
 python3 - "$OUT" <<'PY'
 import json, pathlib, sys

@@ -626,6 +626,16 @@ class MappingCore:
             work.append((device, batch, fut))
         return work
 
+    def warm_up(self) -> None:
+        """Step worker: two steps of a throwaway state with the default config's stepper, so
+        that the first batches do not pay for loading the backend (Warp: CUDA context and
+        kernel modules, ~0.3 s on the GPU machine; numpy: first-call costs)."""
+        config = self.default_config
+        stepper = self._stepper(config_key(config), 0, config)
+        state = FilterState()
+        for _ in range(2):
+            stepper.step([state], np.array([[0.5, 0.5]]), [np.array([[2.0, 0.3], [3.0, -1.0]])])
+
     def _stepper(self, key: tuple, chunk: int, config: PhdConfig) -> object:
         """The stepper of config ``key`` for parallel chunk ``chunk`` (one user at a time)."""
         stepper = self._steppers.get((key, chunk))

@@ -137,6 +137,7 @@ class Service:
             self.bridge.open()
         if self.store is None:
             await server.start()
+        await self.loop.run_in_executor(self.core._executor, self.core.warm_up)
         for name in ("", SERVICE_NAME):
             await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
         host = cfg.grpc_address.rsplit(":", 1)[0]
