@@ -208,11 +208,14 @@ def pair_likelihoods(
     config: PhdConfig,
     capacity: int | None = None,
     status: wp.array | None = None,
+    per_component: bool | None = None,
 ) -> PairsDevice:
     """Innovation, Mahalanobis distance, gate, likelihood and eq.-(8) numerator of all pairs.
 
     ``capacity``: pair rows to allocate (None: read the number back); more pairs than that set
-    the overflow flag of ``status``.
+    the overflow flag of ``status``. ``per_component``: one thread per component looping over
+    its detections (``pair_rows_kernel``, ~3x faster on Warp's CPU backend) instead of one per
+    pair (``pair_kernel``); None: per component on the CPU, per pair on CUDA.
     """
     d = comp_off.device
     B = comp_off.shape[0] - 1
@@ -229,9 +232,13 @@ def pair_likelihoods(
         _empty(n, wp.float64, d),
         _empty(n, wp.float64, d),
     )
+    if per_component is None:
+        per_component = wp.get_device(d).is_cpu
+    if per_component:
+        out.gate.zero_()
     _launch(
-        K.pair_kernel,
-        n,
+        K.pair_rows_kernel if per_component else K.pair_kernel,
+        terms.weights.shape[0] if per_component else n,
         [
             offsets,
             comp_off,

@@ -109,12 +109,19 @@ def test_predict_and_component_terms(jacobian: str) -> None:
         close(ref.log_normaliser, terms.log_norm.numpy()[s])
 
 
-def test_pair_kernel_matches_numpy() -> None:
+@pytest.mark.parametrize("per_component", [True, False], ids=["per-component", "per-pair"])
+def test_pair_kernel_matches_numpy(per_component: bool) -> None:
+    """Both layouts of the all-pairs kernel (per component: the CPU default; per pair: the
+    CUDA default) against updater.pair_likelihoods."""
     config = PhdConfig(gate_threshold=30.0)  # a wide gate, so that many pairs gate
     mixtures, ue, prev, dets = random_batch(2, SIZES)
     mix, ue_d, prev_d, has, det_off_d, z_d, _ = upload(mixtures, ue, prev, dets)
     terms = kb.predict_terms(mix, prev_d, has, ue_d, config)
-    pairs = kb.pair_likelihoods(mix.offsets, terms, det_off_d, z_d, config)
+    pairs = kb.pair_likelihoods(
+        mix.offsets, terms, det_off_d, z_d, config, capacity=sum(J * M for J, M in SIZES) + 7,
+        per_component=per_component,
+    )  # fmt: skip
+    assert not pairs.gate.numpy()[-7:].any()  # rows past the last pair: gate 0
     off = mix.offsets.numpy()
     p_off = pairs.offsets.numpy()
     assert p_off[-1] == sum(J * M for J, M in SIZES)
