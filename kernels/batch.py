@@ -213,9 +213,9 @@ def pair_likelihoods(
     """Innovation, Mahalanobis distance, gate, likelihood and eq.-(8) numerator of all pairs.
 
     ``capacity``: pair rows to allocate (None: read the number back); more pairs than that set
-    the overflow flag of ``status``. ``per_component``: one thread per component looping over
-    its detections (``pair_rows_kernel``, ~3x faster on Warp's CPU backend) instead of one per
-    pair (``pair_kernel``); None: per component on the CPU, per pair on CUDA.
+    the overflow flag of ``status``. ``per_component``: ``pair_kernel`` with one thread per
+    component looping over its detections (faster on Warp's CPU backend) instead of one per
+    pair; None: per component on the CPU, per pair on CUDA.
     """
     d = comp_off.device
     B = comp_off.shape[0] - 1
@@ -237,7 +237,7 @@ def pair_likelihoods(
     if per_component:
         out.gate.zero_()
     _launch(
-        K.pair_rows_kernel if per_component else K.pair_kernel,
+        K.pair_kernel,
         terms.weights.shape[0] if per_component else n,
         [
             offsets,
@@ -250,6 +250,7 @@ def pair_likelihoods(
             detections,
             config.gate_threshold,
             config.detection_probability,
+            int(per_component),
             out.innovation,
             out.mahalanobis2,
             out.gate,

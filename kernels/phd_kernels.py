@@ -158,48 +158,6 @@ def predict_terms_kernel(
     log_norm_out[k] = -wp.log(f64(2.0) * PI * wp.sqrt(det))
 
 
-@wp.func
-def write_pair(
-    t: int,
-    i: int,
-    j: int,
-    w_pred: wp.array(dtype=f64),
-    h: wp.array(dtype=vec2d),
-    S_inv: wp.array(dtype=mat22d),
-    log_norm: wp.array(dtype=f64),
-    detections: wp.array(dtype=vec2d),
-    gate_threshold: f64,
-    detection_probability: f64,
-    nu_out: wp.array(dtype=vec2d),
-    d2_out: wp.array(dtype=f64),
-    gate_out: wp.array(dtype=i32),
-    q_out: wp.array(dtype=f64),
-    numer_out: wp.array(dtype=f64),
-):
-    """updater.pair_likelihoods for component i and detection j into pair row t, plus the
-    numerator of eq. (8).
-
-    nu = [z_d - h_d, wrap(z_theta - h_theta)], d2 = nu^T S_i^-1 nu, gate = d2 <= T_G,
-    q = exp(log_norm_i - d2 / 2), numer = P_D w_i q inside the gate, else 0.
-    """
-    z = detections[j]
-    hz = h[i]
-    nu0 = z[0] - hz[0]
-    nu1 = wrap_angle(z[1] - hz[1])
-    Si = S_inv[i]
-    d2 = Si[0, 0] * (nu0 * nu0) + (Si[0, 1] + Si[1, 0]) * nu0 * nu1 + Si[1, 1] * (nu1 * nu1)
-    q = wp.exp(log_norm[i] - f64(0.5) * d2)
-    nu_out[t] = vec2d(nu0, nu1)
-    d2_out[t] = d2
-    q_out[t] = q
-    if d2 <= gate_threshold:
-        gate_out[t] = 1
-        numer_out[t] = detection_probability * w_pred[i] * q
-    else:
-        gate_out[t] = 0
-        numer_out[t] = f64(0.0)
-
-
 @wp.kernel
 def pair_kernel(
     pair_off: wp.array(dtype=i32),
@@ -212,64 +170,61 @@ def pair_kernel(
     detections: wp.array(dtype=vec2d),
     gate_threshold: f64,
     detection_probability: f64,
+    per_component: int,
     nu_out: wp.array(dtype=vec2d),
     d2_out: wp.array(dtype=f64),
     gate_out: wp.array(dtype=i32),
     q_out: wp.array(dtype=f64),
     numer_out: wp.array(dtype=f64),
 ):
-    """One thread per pair row t (:func:`write_pair`); rows past the last pair (capacity) get
-    gate 0. The GPU layout: every pair its own thread."""
-    t = wp.tid()
-    if not used(pair_off, t):
-        gate_out[t] = 0
-        return
-    b = owner(pair_off, t)
-    p = t - pair_off[b]
-    n_det = det_off[b + 1] - det_off[b]
-    i = comp_off[b] + p // n_det
-    j = det_off[b] + p % n_det
-    write_pair(
-        t, i, j, w_pred, h, S_inv, log_norm, detections, gate_threshold,
-        detection_probability, nu_out, d2_out, gate_out, q_out, numer_out,
-    )  # fmt: skip
+    """updater.pair_likelihoods for every pair (i, j) of a UE, row-major, plus the numerator
+    of eq. (8): nu = [z_d - h_d, wrap(z_theta - h_theta)], d2 = nu^T S_i^-1 nu,
+    gate = d2 <= T_G, q = exp(log_norm_i - d2 / 2), numer = P_D w_i q inside the gate, else 0.
 
-
-@wp.kernel
-def pair_rows_kernel(
-    pair_off: wp.array(dtype=i32),
-    comp_off: wp.array(dtype=i32),
-    det_off: wp.array(dtype=i32),
-    w_pred: wp.array(dtype=f64),
-    h: wp.array(dtype=vec2d),
-    S_inv: wp.array(dtype=mat22d),
-    log_norm: wp.array(dtype=f64),
-    detections: wp.array(dtype=vec2d),
-    gate_threshold: f64,
-    detection_probability: f64,
-    nu_out: wp.array(dtype=vec2d),
-    d2_out: wp.array(dtype=f64),
-    gate_out: wp.array(dtype=i32),
-    q_out: wp.array(dtype=f64),
-    numer_out: wp.array(dtype=f64),
-):
-    """One thread per component i, looping over its UE's detections: the same rows as
-    :func:`pair_kernel` (row-major (i, j)), with one owner search per component instead of one
-    per pair. The CPU layout (Warp's CPU backend runs threads one after another); rows past the
-    capacity are not written (the step is then redone), rows past the last pair must be zeroed
-    in ``gate_out`` before."""
-    i = wp.tid()
-    if not used(comp_off, i):
+    ``per_component`` 0 (the CUDA layout): one thread per pair row t; rows past the last pair
+    (capacity) get gate 0. 1 (the CPU layout: Warp's CPU backend runs threads one after
+    another): one thread per component i looping over its UE's detections, one owner search
+    per component instead of one per pair; rows past the capacity are not written (the step is
+    then redone) and rows past the last pair must be zeroed in ``gate_out`` before.
+    """
+    k = wp.tid()
+    offsets = pair_off
+    if per_component != 0:
+        offsets = comp_off
+    if not used(offsets, k):
+        if per_component == 0:
+            gate_out[k] = 0
         return
-    b = owner(comp_off, i)
+    b = owner(offsets, k)
     d0 = det_off[b]
     n_det = det_off[b + 1] - d0
-    t0 = pair_off[b] + (i - comp_off[b]) * n_det
-    for k in range(wp.min(n_det, gate_out.shape[0] - t0)):
-        write_pair(
-            t0 + k, i, d0 + k, w_pred, h, S_inv, log_norm, detections, gate_threshold,
-            detection_probability, nu_out, d2_out, gate_out, q_out, numer_out,
-        )  # fmt: skip
+    i = k
+    t0 = pair_off[b] + (k - comp_off[b]) * n_det
+    n = wp.min(n_det, gate_out.shape[0] - t0)
+    if per_component == 0:
+        p = k - pair_off[b]
+        i = comp_off[b] + p // n_det
+        d0 = d0 + p % n_det
+        t0 = k
+        n = 1
+    hz = h[i]
+    Si = S_inv[i]
+    for m in range(n):
+        t = t0 + m
+        z = detections[d0 + m]
+        nu0 = z[0] - hz[0]
+        nu1 = wrap_angle(z[1] - hz[1])
+        d2 = Si[0, 0] * (nu0 * nu0) + (Si[0, 1] + Si[1, 0]) * nu0 * nu1 + Si[1, 1] * (nu1 * nu1)
+        q = wp.exp(log_norm[i] - f64(0.5) * d2)
+        nu_out[t] = vec2d(nu0, nu1)
+        d2_out[t] = d2
+        q_out[t] = q
+        if d2 <= gate_threshold:
+            gate_out[t] = 1
+            numer_out[t] = detection_probability * w_pred[i] * q
+        else:
+            gate_out[t] = 0
+            numer_out[t] = f64(0.0)
 
 
 @wp.kernel
