@@ -219,6 +219,7 @@ def main() -> None:
         print(f"check {d} against numpy: {json.dumps(c)}", flush=True)
     overhead = {d: host_overhead(d, 20) for d in warp_devices}
     stages = {d: stage_profile(10_000, 50, 30, d, 3) for d in extra}
+    cpu_stages = {} if args.skip_cpu else stage_profile(300, 50, 30, "cpu", 3)
 
     args.out.mkdir(parents=True, exist_ok=True)
     result = {
@@ -228,9 +229,13 @@ def main() -> None:
         "check_against_numpy": checks,
         "host_overhead_s": overhead,
         "stage_s_B10000": stages,
+        "stage_s_cpu_B300": cpu_stages,
     }
     (args.out / "bench_filter_step.json").write_text(json.dumps(result, indent=2))
 
+    if cpu_stages:
+        ms = {k: round(v * 1e3, 2) for k, v in sorted(cpu_stages.items(), key=lambda kv: -kv[1])}
+        print(f"\nWarp CPU stages, B = 300, J = 50, M = 30 (ms): {ms}")
     print("\nUE-steps/s (time per step), J components and M detections per UE")
     paths = ["numpy", "numpy-vectorized"]
     paths += [] if args.skip_cpu else ["warp-list:cpu", "warp-device:cpu"]
