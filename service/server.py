@@ -62,6 +62,7 @@ SNAPSHOT_TICKS = 30
 snapshotted longest ago), so that snapshot work is spread over the interval instead of
 stalling the step worker once per interval (a latency spike that grows with the fleet)."""
 SNAPSHOT_MIN_TICK_S = 0.05
+"""Shortest round: a short interval gets fewer rounds (tests snapshot every fraction of a s)."""
 
 
 class Service:
