@@ -141,6 +141,12 @@ def _cmul(a: wp.vec2d, b: wp.vec2d) -> wp.vec2d:
 
 
 @wp.func
+def _block_sum(re: F, im: F) -> wp.vec2d:
+    """Block-wide sum of the lanes' complex values ``re + j im`` (every lane gets it)."""
+    return wp.vec2d(wp.tile_sum(wp.tile(re))[0], wp.tile_sum(wp.tile(im))[0])
+
+
+@wp.func
 def _cholesky(a: wp.array3d(dtype=F), d: int, n: int):
     """In-place lower Cholesky factor of ``a[d, :n, :n]``."""
     for j in range(n):
@@ -284,10 +290,9 @@ def zoom_dft(
         t = cr * sr - ci * si
         ci = cr * si + ci * sr
         cr = t
-    total_re = wp.tile_sum(wp.tile(acc_re))[0]
-    total_im = wp.tile_sum(wp.tile(acc_im))[0]
+    total = _block_sum(acc_re, acc_im)
     if lane == 0:
-        out[q] = wp.vec2d(total_re / wsum, total_im / wsum)
+        out[q] = total / wsum
 
 
 @wp.kernel(enable_backward=False)
@@ -431,15 +436,14 @@ def angle_finish(
         prod = _cmul(wp.vec2d(fe[0], -fe[1]), a)
         acc_re += prod[0]
         acc_im += prod[1]
-    g_re = wp.tile_sum(wp.tile(acc_re))[0]
-    g_im = wp.tile_sum(wp.tile(acc_im))[0]
+    gain = _block_sum(acc_re, acc_im)
     if lane == 0:
         energy = F(0.0)
         for j in range(n_fit):
             energy += _abs2(zoom[base + j])
         rho[i] = m0 / wp.max(energy, tiny)
         phi[i] = ph
-        g2 = g_re * g_re + g_im * g_im
+        g2 = _abs2(gain)
         own[i] = g2 * g2
 
 
@@ -584,10 +588,9 @@ def leak_q(
         v = sym[b, c] * prof[d * n_b + b]
         acc_re += v[0]
         acc_im += v[1]
-    total_re = wp.tile_sum(wp.tile(acc_re))[0]
-    total_im = wp.tile_sum(wp.tile(acc_im))[0]
+    total = _block_sum(acc_re, acc_im)
     if lane == 0:
-        q[d, a] = wp.vec2d(total_re, total_im)
+        q[d, a] = total
 
 
 @wp.kernel(enable_backward=False)
