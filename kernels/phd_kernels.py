@@ -188,25 +188,29 @@ def pair_kernel(
     then redone) and rows past the last pair must be zeroed in ``gate_out`` before.
     """
     k = wp.tid()
-    offsets = pair_off
-    if per_component != 0:
-        offsets = comp_off
-    if not used(offsets, k):
-        if per_component == 0:
-            gate_out[k] = 0
-        return
-    b = owner(offsets, k)
-    d0 = det_off[b]
-    n_det = det_off[b + 1] - d0
-    i = k
-    t0 = pair_off[b] + (k - comp_off[b]) * n_det
-    n = wp.min(n_det, gate_out.shape[0] - t0)
+    i = k  # per component: thread k is component k, rows t0 .. t0 + n with detections d0 ..
+    d0 = int(0)
+    t0 = int(0)
+    n = int(0)
     if per_component == 0:
+        if not used(pair_off, k):
+            gate_out[k] = 0
+            return
+        b = owner(pair_off, k)
         p = k - pair_off[b]
+        n_det = det_off[b + 1] - det_off[b]
         i = comp_off[b] + p // n_det
-        d0 = d0 + p % n_det
+        d0 = det_off[b] + p % n_det
         t0 = k
         n = 1
+    else:
+        if not used(comp_off, k):
+            return
+        b = owner(comp_off, k)
+        d0 = det_off[b]
+        n_det = det_off[b + 1] - d0
+        t0 = pair_off[b] + (k - comp_off[b]) * n_det
+        n = wp.min(n_det, gate_out.shape[0] - t0)
     hz = h[i]
     Si = S_inv[i]
     for m in range(n):
