@@ -308,12 +308,10 @@ def history_chunk_name(device_id: str, incarnation: int, first_step: int, last_s
     return f"{device_id}.{incarnation}.{first_step:012d}-{last_step:012d}.hist"
 
 
-def _chunk_device(name: str) -> str | None:
-    """The device id of a history chunk's file name (None when it is not one)."""
+def _is_history_chunk(name: str) -> bool:
+    """Whether a file name is one of :func:`history_chunk_name`."""
     parts = name.rsplit(".", 3)
-    if len(parts) != 4 or parts[3] != "hist" or not parts[1].isdigit():
-        return None
-    return parts[0]
+    return len(parts) == 4 and parts[3] == "hist" and parts[1].isdigit()
 
 
 def encode_snapshot(snap: DeviceSnapshot) -> bytes:
@@ -556,7 +554,7 @@ def _remove_unreferenced_chunks(state_dir: str, live: dict[str, DeviceSnapshot])
     folder = os.path.join(state_dir, "snapshots")
     named = {c[0] for snap in live.values() for c in snap.history_chunks}
     for name in os.listdir(folder):
-        if _chunk_device(name) is not None and name not in named:
+        if _is_history_chunk(name) and name not in named:
             log.info("removing an unreferenced history chunk", extra={"file": name})
             os.remove(os.path.join(folder, name))
 
@@ -787,13 +785,8 @@ class StateStore:
                     extra={"shards": count, "requested": self._requested_shards},
                 )
             return count
-        tmp = meta_path + ".tmp"
-        with open(tmp, "w") as fh:
-            json.dump({"format": 1, "shards": self._requested_shards}, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, meta_path)
-        _fsync_dir(self._wal_dir())
+        meta = json.dumps({"format": 1, "shards": self._requested_shards}).encode()
+        _atomic_write(meta_path, meta, True, "shard count")
         return self._requested_shards
 
     def recover(self) -> Recovery:
