@@ -21,14 +21,9 @@ import time
 from benchlib import use_source_tree
 
 use_source_tree()
-from radarmap.filter.config import preset_config  # noqa: E402
-from radarmap.scenario import load_scenario  # noqa: E402
-from radarmap.service.config import ServiceConfig  # noqa: E402
-from radarmap.service.core import Device, MappingCore  # noqa: E402
+from bench_step_worker import BenchFleet  # noqa: E402
+
 from radarmap.service.durability import StateStore, capture_device, encode_snapshot  # noqa: E402
-from radarmap.service.uesim import batch_header, make_fleet  # noqa: E402
-from radarmap.service.validation import validate_batch  # noqa: E402
-from radarmap_client.v1 import types_pb2  # noqa: E402
 
 
 def main() -> None:
@@ -38,20 +33,12 @@ def main() -> None:
     p.add_argument("--more", type=int, default=300)
     p.add_argument("--fsync", choices=["always", "interval", "never"], default="never")
     args = p.parse_args()
-    config = preset_config("paper")
-    fleet = make_fleet(load_scenario("corridor"), args.devices, detections=30)
-    core = MappingCore(ServiceConfig(backend="vectorized"), None, config)
-    devices = [Device(ue.device_id, config, 2000, False) for ue in fleet]
+    bench = BenchFleet(args.devices, "vectorized", "paper")
+    devices = bench.devices
 
     def run_steps(first: int, count: int) -> None:
         for k in range(first, first + count):
-            work = []
-            for device, ue in zip(devices, fleet, strict=True):
-                raw = batch_header(ue.device_id, k + 1, 0) + ue.body(k)[1]
-                work.append(
-                    (device, validate_batch(types_pb2.DetectionBatch.FromString(raw)), None)
-                )
-            core._apply(work)
+            bench.core._apply(bench.batches(k))
 
     def per_device_ms(fn) -> float:
         t0 = time.perf_counter()
@@ -65,15 +52,14 @@ def main() -> None:
             store = StateStore(tmp, fsync=args.fsync)
             store.recover()
             for d in devices:
-                store.log_create(d.device_id, config, auto=False, created_ns=d.created_ns)
+                store.log_create(d.device_id, bench.config, auto=False, created_ns=d.created_ns)
             embedded = per_device_ms(lambda d: encode_snapshot(capture_device(d)))
             first = per_device_ms(lambda d: store.write_snapshot(capture_device(d)))
             run_steps(args.steps, args.more)
             after = per_device_ms(lambda d: store.write_snapshot(capture_device(d)))
             store.close()
     finally:
-        core._executor.shutdown()
-        core._chunk_pool.shutdown()
+        bench.close()
     out = {
         "devices": args.devices,
         "steps": args.steps,

@@ -27,18 +27,35 @@ from radarmap.service.validation import validate_batch  # noqa: E402
 from radarmap_client.v1 import types_pb2  # noqa: E402
 
 
-def run(n_devices: int, steps: int, backend: str, preset: str, step_threads: int) -> dict:
-    config = preset_config(preset)
-    fleet = make_fleet(load_scenario("corridor"), n_devices, detections=30)
-    core = MappingCore(ServiceConfig(backend=backend, step_threads=step_threads), None, config)
-    devices = [Device(ue.device_id, config, 2000, False) for ue in fleet]
-    work = []
-    for k in range(steps):
-        batches = []
-        for device, ue in zip(devices, fleet, strict=True):
+class BenchFleet:
+    """N bench devices (bench_service's corridor fleet, 30 detections per batch) and a
+    ``MappingCore`` to step them without transport; ``close()`` stops its threads."""
+
+    def __init__(self, n_devices: int, backend: str, preset: str, step_threads: int = 1):
+        self.config = preset_config(preset)
+        self.fleet = make_fleet(load_scenario("corridor"), n_devices, detections=30)
+        self.core = MappingCore(
+            ServiceConfig(backend=backend, step_threads=step_threads), None, self.config
+        )
+        self.devices = [Device(ue.device_id, self.config, 2000, False) for ue in self.fleet]
+
+    def batches(self, k: int) -> list:
+        """Step k's validated batch of every device, as ``MappingCore._apply`` takes them."""
+        work = []
+        for device, ue in zip(self.devices, self.fleet, strict=True):
             raw = batch_header(ue.device_id, k + 1, 0) + ue.body(k)[1]
-            batches.append((device, validate_batch(types_pb2.DetectionBatch.FromString(raw)), None))
-        work.append(batches)
+            work.append((device, validate_batch(types_pb2.DetectionBatch.FromString(raw)), None))
+        return work
+
+    def close(self) -> None:
+        self.core._executor.shutdown()
+        self.core._chunk_pool.shutdown()
+
+
+def run(n_devices: int, steps: int, backend: str, preset: str, step_threads: int) -> dict:
+    bench = BenchFleet(n_devices, backend, preset, step_threads)
+    core, devices = bench.core, bench.devices
+    work = [bench.batches(k) for k in range(steps)]
     try:
         for batches in work[: steps // 2]:
             core._apply(batches)
@@ -47,8 +64,7 @@ def run(n_devices: int, steps: int, backend: str, preset: str, step_threads: int
             core._apply(batches)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     finally:
-        core._executor.shutdown()
-        core._chunk_pool.shutdown()
+        bench.close()
     n = (steps - steps // 2) * n_devices
     components = sum(len(d.filter.mixture) for d in devices) / n_devices
     return {
