@@ -43,6 +43,20 @@ def used(offsets: wp.array(dtype=i32), k: int) -> bool:
 
 
 @wp.func
+def pair_indices(
+    pair_off: wp.array(dtype=i32),
+    comp_off: wp.array(dtype=i32),
+    det_off: wp.array(dtype=i32),
+    t: int,
+) -> tuple[int, int, int]:
+    """(UE b, component i, detection j) of pair row t (rows of a UE are row-major (i, j))."""
+    b = owner(pair_off, t)
+    p = t - pair_off[b]
+    n_det = det_off[b + 1] - det_off[b]
+    return b, comp_off[b] + p // n_det, det_off[b] + p % n_det
+
+
+@wp.func
 def overflowed(status: wp.array(dtype=i32)) -> bool:
     """Whether an earlier stage of this step ran out of capacity (the step is then redone)."""
     return status[0] != 0
@@ -196,11 +210,7 @@ def pair_kernel(
         if not used(pair_off, k):
             gate_out[k] = 0
             return
-        b = owner(pair_off, k)
-        p = k - pair_off[b]
-        n_det = det_off[b + 1] - det_off[b]
-        i = comp_off[b] + p // n_det
-        d0 = det_off[b] + p % n_det
+        _b, i, d0 = pair_indices(pair_off, comp_off, det_off, k)
         t0 = k
         n = 1
     else:
@@ -335,11 +345,7 @@ def detected_kernel(
     t = wp.tid()
     if overflowed(status) or gate[t] == 0:
         return
-    b = owner(pair_off, t)
-    p = t - pair_off[b]
-    n_det = det_off[b + 1] - det_off[b]
-    i = comp_off[b] + p // n_det
-    j = det_off[b] + p % n_det
+    b, i, j = pair_indices(pair_off, comp_off, det_off, t)
     pos = cand_off[b] + (comp_off[b + 1] - comp_off[b]) + (gate_scan[t] - gate_scan[pair_off[b]])
     Ki = K[i]
     n = nu[t]
