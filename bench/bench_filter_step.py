@@ -11,7 +11,10 @@ after a warm-up, with wp.synchronize_device before each clock read.
 Paths: "numpy" = NumpyBatchStepper.step; "numpy-vectorized" = VectorizedBatchStepper.step (all
 B UEs at once); "warp-list" = WarpBatchStepper.step (uploads the list of FilterState,
 downloads list[StepResult]); "warp-device" = DeviceMixtureBatch.step with inputs already on
-the device (the throughput path).
+the device (the throughput path: the fused one-block-per-UE kernel of
+radarmap.kernels.fused_step); "warp-device-multi" = the same with ``fused=False`` (the
+multi-launch step, one kernel per stage). On CUDA the fused kernel's lanes per UE are also
+swept at B = 10 000.
 """
 
 import argparse
@@ -34,6 +37,7 @@ from radarmap.kernels import batch as kb  # noqa: E402
 from radarmap.kernels import synthetic  # noqa: E402
 
 H100_BANDWIDTH = 3.35e12  # bytes/s, H100 SXM HBM3
+BANDWIDTH = {"H100": H100_BANDWIDTH, "H200": 4.8e12}  # bytes/s by card name (H200: HBM3e)
 COMPONENT_BYTES = 8 + 16 + 32 + 4 + 8  # weight, mean, cov, type (int32), birth id
 UE_STATE_BYTES = 16 + 4 + 8 + 8  # ue_prev, has_prev, next_birth_id, steps
 
@@ -107,28 +111,57 @@ def bench_case(B: int, J: int, M: int, devices: list[str], repeats: int, numpy_m
                 device,
             )
             row[f"warp-list:{device}"] = {"step_s": t}
-        batch0 = kb.DeviceMixtureBatch.from_states(states, device=device)
         ue_d = wp.array(ue, dtype=wp.vec2d, device=device)
         off_d = wp.array(det_off, dtype=wp.int32, device=device)
         z_d = wp.array(flat, dtype=wp.vec2d, device=device)
-        t = median_time(lambda b, a=(ue_d, off_d, z_d): b.step(*a), batch0.copy, repeats, device)
-        after = batch0.copy()
-        after.step(ue_d, off_d, z_d)
-        nbytes = step_bytes(batch0, after, len(flat))
-        row[f"warp-device:{device}"] = {
-            "step_s": t,
-            "bytes": nbytes,
-            "h100_floor_s": nbytes / H100_BANDWIDTH,
-            "components_out": components(after),
-        }
+        for path, fused in (("warp-device", True), ("warp-device-multi", False)):
+            batch0 = kb.DeviceMixtureBatch.from_states(states, device=device, fused=fused)
+            t = median_time(
+                lambda b, a=(ue_d, off_d, z_d): b.step(*a), batch0.copy, repeats, device
+            )
+            after = batch0.copy()
+            after.step(ue_d, off_d, z_d)
+            nbytes = step_bytes(batch0, after, len(flat))
+            row[f"{path}:{device}"] = {
+                "step_s": t,
+                "bytes": nbytes,
+                "floor_s": nbytes / card_bandwidth(device),
+                "components_out": components(after),
+                "multi_launch_ran": after.capacity.pairs > 0,
+            }
     return row
 
 
-def stage_profile(B: int, J: int, M: int, device: str, repeats: int) -> dict[str, float]:
-    """Mean seconds per stage of DeviceMixtureBatch.step (synchronised after each stage)."""
+def card_bandwidth(device: str) -> float:
+    """Memory bandwidth of the device's card (bytes/s); the H100's for unknown cards."""
+    name = str(wp.get_device(device).name)
+    return next((bw for key, bw in BANDWIDTH.items() if key in name), H100_BANDWIDTH)
+
+
+def block_dim_sweep(device: str, repeats: int, block_dims=(32, 64, 128)) -> dict[int, float]:
+    """Seconds per fused B = 10 000, J = 50, M = 30 step by lanes per UE."""
+    states, ue, dets = synthetic.dense_batch(10_000, 50, 30, seed=10_000 + 7 * 50 + 13 * 30)
+    det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
+    args = (
+        wp.array(ue, dtype=wp.vec2d, device=device),
+        wp.array(det_off, dtype=wp.int32, device=device),
+        wp.array(np.concatenate(dets), dtype=wp.vec2d, device=device),
+    )
+    out = {}
+    for block_dim in block_dims:
+        batch0 = kb.DeviceMixtureBatch.from_states(states, device=device, block_dim=block_dim)
+        out[block_dim] = median_time(lambda b: b.step(*args), batch0.copy, repeats, device)
+    return out
+
+
+def stage_profile(
+    B: int, J: int, M: int, device: str, repeats: int, fused: bool = False
+) -> dict[str, float]:
+    """Mean seconds per stage of DeviceMixtureBatch.step (synchronised after each stage; the
+    multi-launch step by default, whose stages are kernels of their own)."""
     states, ue, dets = synthetic.dense_batch(B, J, M, seed=B + 7 * J + 13 * M)
     det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
-    batch0 = kb.DeviceMixtureBatch.from_states(states, device=device)
+    batch0 = kb.DeviceMixtureBatch.from_states(states, device=device, fused=fused)
     args = (
         wp.array(ue, dtype=wp.vec2d, device=device),
         wp.array(det_off, dtype=wp.int32, device=device),
@@ -220,6 +253,7 @@ def main() -> None:
     overhead = {d: host_overhead(d, 20) for d in warp_devices}
     stages = {d: stage_profile(10_000, 50, 30, d, 3) for d in extra}
     cpu_stages = {} if args.skip_cpu else stage_profile(300, 50, 30, "cpu", 3)
+    sweeps = {d: block_dim_sweep(d, 5) for d in extra}
 
     args.out.mkdir(parents=True, exist_ok=True)
     result = {
@@ -230,17 +264,18 @@ def main() -> None:
         "host_overhead_s": overhead,
         "stage_s_B10000": stages,
         "stage_s_cpu_B300": cpu_stages,
+        "fused_block_dim_s_B10000": sweeps,
     }
     (args.out / "bench_filter_step.json").write_text(json.dumps(result, indent=2))
 
     if cpu_stages:
         ms = {k: round(v * 1e3, 2) for k, v in sorted(cpu_stages.items(), key=lambda kv: -kv[1])}
-        print(f"\nWarp CPU stages, B = 300, J = 50, M = 30 (ms): {ms}")
+        print(f"\nWarp CPU stages (multi-launch), B = 300, J = 50, M = 30 (ms): {ms}")
     print("\nUE-steps/s (time per step), J components and M detections per UE")
     paths = ["numpy", "numpy-vectorized"]
-    paths += [] if args.skip_cpu else ["warp-list:cpu", "warp-device:cpu"]
+    paths += [] if args.skip_cpu else ["warp-list:cpu", "warp-device:cpu", "warp-device-multi:cpu"]
     for d in extra:
-        paths += [f"warp-list:{d}", f"warp-device:{d}"]
+        paths += [f"warp-list:{d}", f"warp-device:{d}", f"warp-device-multi:{d}"]
     print(f"{'B':>6} {'J':>4} {'M':>4} " + " ".join(f"{p:>24}" for p in paths))
     for row in rows:
         cells = []
@@ -252,15 +287,18 @@ def main() -> None:
                 cells.append(f"{'-':>24}")
         print(f"{row['B']:>6} {row['J']:>4} {row['M']:>4} " + " ".join(cells))
     for d in extra:
-        print(f"\n{d}: measured vs H100 bandwidth floor (3.35 TB/s)")
+        print(f"\n{d}: measured vs its bandwidth floor ({card_bandwidth(d) / 1e12:.2f} TB/s)")
         for row in rows:
             r = row.get(f"warp-device:{d}")
             if r:
                 print(
                     f"B={row['B']:>6} J={row['J']:>4} M={row['M']:>4}: {r['bytes'] / 1e6:8.2f} MB,"
-                    f" floor {r['h100_floor_s'] * 1e6:8.1f} us, measured {r['step_s'] * 1e6:9.1f}"
-                    f" us ({r['step_s'] / r['h100_floor_s']:6.1f}x floor)"
+                    f" floor {r['floor_s'] * 1e6:8.1f} us, measured {r['step_s'] * 1e6:9.1f}"
+                    f" us ({r['step_s'] / r['floor_s']:6.1f}x floor)"
+                    + (" [multi-launch fallback]" if r["multi_launch_ran"] else "")
                 )
+        print(f"{d}: fused B=10000 step by lanes per UE:",
+              ", ".join(f"{k}: {t * 1e6:.0f} us" for k, t in sweeps[d].items()))  # fmt: skip
     for d, per_stage in stages.items():
         total = sum(per_stage.values())
         print(f"\n{d}: stages of one B=10000, J=50, M=30 step (synchronised, {total * 1e3:.2f} ms)")

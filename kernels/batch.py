@@ -24,6 +24,7 @@ import warp as wp
 from radarmap.filter.config import PhdConfig
 from radarmap.filter.mixture import GaussianMixture
 from radarmap.filter.phd import FilterState, StepResult, batch_inputs
+from radarmap.kernels import fused_step as F  # noqa: N812
 from radarmap.kernels import phd_kernels as K  # noqa: N812
 from radarmap.kernels.runtime import default_device, init_warp
 
@@ -541,11 +542,16 @@ class StepCapacity:
 
     pairs: int = 0
     candidates: int = 0
+    fused_slot: int = 0  # candidate rows per UE of the fused step (<= fused_step.CAND_SLOT)
 
     def learn(self, status: np.ndarray) -> None:
         """Grow to the numbers of pairs and candidates a step needed (status[1], status[2])."""
         self.pairs = max(self.pairs, _headroom(int(status[1])))
         self.candidates = max(self.candidates, _headroom(int(status[2])))
+
+    def learn_fused(self, largest: int) -> None:
+        """Grow the fused step's slot to the most candidates a UE needed (plus a quarter)."""
+        self.fused_slot = max(self.fused_slot, min(F.CAND_SLOT, largest + largest // 4 + 8))
 
 
 def _headroom(n: int) -> int:
@@ -557,6 +563,10 @@ class DeviceMixtureBatch:
     and step counters. :meth:`step` advances all UEs in place without per-UE Python work.
 
     ``parallel_reduce``: which reduction :func:`reduce` runs (None: per device).
+    ``fused``: run a step as :mod:`radarmap.kernels.fused_step`'s one block per UE (the
+    default), falling back to the multi-launch step for a batch where a UE does not fit its
+    limits; ``block_dim``: the fused kernel's lanes per UE (None: 64 on CUDA, 1 on the CPU;
+    more than 1 on the CPU needs ``warp.config.enable_cpu_blocks``).
     """
 
     def __init__(
@@ -570,6 +580,8 @@ class DeviceMixtureBatch:
         capacity: StepCapacity | None = None,
         parallel_reduce: bool | None = None,
         host_counts: np.ndarray | None = None,
+        fused: bool = True,
+        block_dim: int | None = None,
     ) -> None:
         self.mixtures = mixtures
         self.ue_prev = ue_prev
@@ -581,6 +593,9 @@ class DeviceMixtureBatch:
         self.capacity = capacity or StepCapacity()
         self.parallel_reduce = parallel_reduce
         self._host_counts = host_counts  # components per UE while known on the host
+        self.fused = fused
+        is_cuda = wp.get_device(self.device).is_cuda
+        self.block_dim = block_dim or (F.BLOCK_DIM_CUDA if is_cuda else 1)
 
     @property
     def num_ues(self) -> int:
@@ -594,6 +609,8 @@ class DeviceMixtureBatch:
         device: str | None = None,
         capacity: StepCapacity | None = None,
         parallel_reduce: bool | None = None,
+        fused: bool = True,
+        block_dim: int | None = None,
     ) -> "DeviceMixtureBatch":
         """Upload host filter states (the states are not modified)."""
         device = device or default_device()
@@ -611,6 +628,8 @@ class DeviceMixtureBatch:
             capacity,
             parallel_reduce,
             np.array([len(s.mixture) for s in states], dtype=np.int64),
+            fused,
+            block_dim,
         )
 
     def to_states(self) -> list[FilterState]:
@@ -639,6 +658,8 @@ class DeviceMixtureBatch:
             self.capacity,
             self.parallel_reduce,
             self._host_counts,
+            self.fused,
+            self.block_dim,
         )
 
     def _capacities(self, det_off: np.ndarray | None, n_det: int) -> tuple[int, int]:
@@ -691,6 +712,10 @@ class DeviceMixtureBatch:
         if ue.shape[0] != self.num_ues or det_off.shape[0] != self.num_ues + 1:
             raise ValueError("ue_xy and detection_offsets must have one entry per UE")
         stage("upload")
+        if self.fused:
+            out = self._fused_step(ue, det_off, z, stage)
+            if out is not None:
+                return out
         pairs_cap, cand_cap = self._capacities(host_off, z.shape[0])
         while True:
             status = wp.zeros(3, dtype=wp.int32, device=d)
@@ -705,6 +730,87 @@ class DeviceMixtureBatch:
         self.mixtures = new
         self._host_counts = None
         return out
+
+    def _fused_step(
+        self, ue: wp.array, det_off: wp.array, z: wp.array, stage: Callable[[str], None]
+    ) -> DeviceStepOutput | None:
+        """The step as one fused launch (plus compaction); None when a UE does not fit the
+        fused limits (the state is then unchanged). A slot too small for a UE's candidates
+        is grown to what it needed and the step redone."""
+        cand_slot = self.capacity.fused_slot or 128
+        while True:
+            status = wp.zeros(2, dtype=wp.int32, device=self.device)
+            new, out = self._fused_attempt(ue, det_off, z, cand_slot, status)
+            overflow, largest = (int(v) for v in status.numpy())
+            stage("fused")
+            if overflow == 0:
+                self.capacity.learn_fused(largest)
+                self.mixtures = new
+                self._host_counts = None
+                return out
+            if largest <= cand_slot or largest > F.CAND_SLOT:
+                return None
+            self.capacity.learn_fused(largest)
+            cand_slot = self.capacity.fused_slot
+
+    def _fused_attempt(
+        self, ue: wp.array, det_off: wp.array, z: wp.array, cand_slot: int, status: wp.array
+    ) -> tuple[Mixtures, DeviceStepOutput]:
+        """One try of :meth:`_fused_step`; the state is only changed when status[0] stays 0."""
+        d, c, B, mix = self.device, self.config, self.num_ues, self.mixtures
+        n_comp, n_det, n_cand = mix.weights.shape[0], z.shape[0], B * cand_slot
+        J_max = int(c.max_components)
+        n_out = B * J_max + 2 * n_det
+        slot = _empty(B + 1, wp.int32, d)
+        _launch(K.slot_kernel, B + 1, [det_off, J_max, slot], d)
+        padded = Mixtures.allocate(n_out, slot)
+        post_count, birth_count, total = (_empty(B, wp.int32, d) for _ in range(3))
+        gated, next_ids = _empty(n_det, wp.int32, d), _empty(B, wp.int64, d)
+        noise = wp.mat22d(*c.measurement_cov.ravel().tolist())
+        inputs = [
+            mix.offsets, mix.weights, mix.means, mix.covs, mix.types, mix.birth_ids,
+            self.ue_prev, self.has_prev, ue, det_off, z, self.next_birth_id,
+            noise, c.survival_probability, int(c.reflector_jacobian == "exact"),
+            c.gate_threshold, c.detection_probability, c.clutter_intensity,
+            c.prune_threshold, c.merge_threshold, J_max, c.birth_weight, cand_slot,
+            _empty(n_comp, wp.float64, d), _empty(n_comp, wp.vec2d, d),
+            _empty(n_comp, wp.mat22d, d), _empty(n_comp, wp.float64, d),
+            wp.empty((n_comp, F.GATE_WORDS), dtype=wp.uint64, device=d),
+            _empty(n_comp, wp.int32, d),
+            _empty(n_det, wp.float64, d),
+            _empty(n_cand, wp.float64, d), _empty(n_cand, wp.vec2d, d),
+            _empty(n_cand, wp.mat22d, d), _empty(n_cand, wp.mat22d, d),
+            _empty(n_cand, wp.int32, d), _empty(n_cand, wp.int64, d),
+            _empty(n_cand, wp.int32, d),
+            wp.empty((n_cand, K.MERGE_WORDS), dtype=wp.uint64, device=d),
+            _empty(n_cand, wp.int32, d),
+            _empty(n_cand, wp.float64, d), _empty(n_cand, wp.vec2d, d),
+            _empty(n_cand, wp.mat22d, d), _empty(n_cand, wp.int32, d),
+            wp.empty((B, K.MERGE_WORDS), dtype=wp.uint64, device=d), _empty(B, wp.int32, d),
+            status, gated,
+            padded.weights, padded.means, padded.covs, padded.types, padded.birth_ids,
+            post_count, birth_count, total, next_ids,
+        ]  # fmt: skip
+        if B > 0:
+            wp.launch_tiled(
+                F.fused_step_kernel, dim=[B], inputs=inputs, block_dim=self.block_dim, device=d
+            )
+        new = Mixtures.allocate(n_out, _offsets(total))
+        _launch(
+            K.compact_kernel,
+            n_out,
+            [new.offsets, slot, status, padded.weights, padded.means, padded.covs,
+             padded.types, padded.birth_ids, new.weights, new.means, new.covs, new.types,
+             new.birth_ids],
+            d,
+        )  # fmt: skip
+        _launch(
+            F.commit_kernel,
+            B,
+            [ue, next_ids, status, self.ue_prev, self.has_prev, self.next_birth_id, self.steps],
+            d,
+        )
+        return new, DeviceStepOutput(post_count, birth_count, gated)
 
     def _attempt(
         self,
@@ -773,10 +879,14 @@ class WarpBatchStepper:
         config: PhdConfig | None = None,
         device: str | None = None,
         parallel_reduce: bool | None = None,
+        fused: bool = True,
+        block_dim: int | None = None,
     ) -> None:
         self.config = config or PhdConfig()
         self.device = device or default_device()
         self.parallel_reduce = parallel_reduce
+        self.fused = fused
+        self.block_dim = block_dim
         self.capacity = StepCapacity()  # learnt over calls
         init_warp()
 
@@ -791,7 +901,13 @@ class WarpBatchStepper:
         det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
         flat_dets = np.concatenate(dets) if dets else np.zeros((0, 2))
         batch = DeviceMixtureBatch.from_states(
-            states, self.config, self.device, self.capacity, self.parallel_reduce
+            states,
+            self.config,
+            self.device,
+            self.capacity,
+            self.parallel_reduce,
+            self.fused,
+            self.block_dim,
         )
         out = batch.step(ue_xy, det_off, flat_dets)
         flat, off = batch.mixtures.to_host()

@@ -64,10 +64,21 @@ def overflowed(status: wp.array(dtype=i32)) -> bool:
 
 @wp.func
 def wrap_angle(a: f64) -> f64:
-    """models.wrap_angle: numpy's mod(a + pi, 2 pi) - pi, with -pi mapped to pi."""
-    r = wp.mod(a + PI, TWO_PI)  # fmod: sign of the dividend
-    if r < f64(0.0):
-        r = r + TWO_PI
+    """models.wrap_angle: numpy's mod(a + pi, 2 pi) - pi, with -pi mapped to pi.
+
+    For x = a + pi in [-2 pi, 4 pi) (every difference of two azimuths in [-pi, pi]) numpy's
+    mod is x, x - 2 pi (exact there: Sterbenz) or x + 2 pi, so fmod, a slow loop on CPUs
+    and GPUs alike, runs only outside that range; the results are equal bit for bit."""
+    x = a + PI
+    r = x
+    if x >= TWO_PI and x < f64(2.0) * TWO_PI:
+        r = x - TWO_PI
+    elif x < f64(0.0) and x >= -TWO_PI:
+        r = x + TWO_PI
+    elif x < -TWO_PI or x >= TWO_PI:
+        r = wp.mod(x, TWO_PI)  # fmod: sign of the dividend
+        if r < f64(0.0):
+            r = r + TWO_PI
     if r == f64(0.0):
         r = f64(0.0)
     w = r - PI
@@ -81,6 +92,81 @@ def inverse22(A: mat22d) -> mat22d:
     """The closed-form inverse of a 2x2 matrix."""
     det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
     return mat22d(A[1, 1] / det, -A[0, 1] / det, -A[1, 0] / det, A[0, 0] / det)
+
+
+@wp.func
+def predict_component(
+    m: vec2d, P: mat22d, landmark_type: int, prev: vec2d, now: vec2d, exact: int
+) -> tuple[vec2d, mat22d]:
+    """predictor.py for one component: a reflector moves with the UE, a scatterer stays.
+
+    Reflector: u_check = d / r, u = [-u_check_y, u_check_x], v = now - prev, t = v^T u,
+    f(m) = m + t u, F = I - (t / r) u_check u^T [- (v^T u_check / r) u u^T if exact];
+    P = F P F^T. Scatterer: m and P unchanged.
+    """
+    if landmark_type != REFLECTOR:
+        return m, P
+    dx = m[0] - prev[0]
+    dy = m[1] - prev[1]
+    r = wp.max(wp.sqrt(dx * dx + dy * dy), MIN_RANGE)
+    c0 = dx / r
+    c1 = dy / r
+    u0 = -c1
+    u1 = c0
+    v0 = now[0] - prev[0]
+    v1 = now[1] - prev[1]
+    t = u0 * v0 + u1 * v1
+    a = t / r
+    F = mat22d(
+        f64(1.0) - a * (c0 * u0), f64(0.0) - a * (c0 * u1),
+        f64(0.0) - a * (c1 * u0), f64(1.0) - a * (c1 * u1),
+    )  # fmt: skip
+    if exact != 0:
+        e = (c0 * v0 + c1 * v1) / r
+        F = mat22d(
+            F[0, 0] - e * (u0 * u0), F[0, 1] - e * (u0 * u1),
+            F[1, 0] - e * (u1 * u0), F[1, 1] - e * (u1 * u1),
+        )  # fmt: skip
+    return vec2d(m[0] + t * u0, m[1] + t * u1), (F @ P) @ wp.transpose(F)
+
+
+@wp.func
+def update_terms(
+    m: vec2d, P: mat22d, now: vec2d, noise: mat22d
+) -> tuple[vec2d, mat22d, mat22d, mat22d, mat22d, f64]:
+    """updater.component_terms for one predicted component at the UE position ``now``:
+    h = [r, atan2(dy, dx)], H = [[dx/r, dy/r], [-dy/r^2, dx/r^2]], S = H P H^T + Sigma,
+    K = P H^T S^-1, P_post = sym(P - K S K^T), log_norm = -log(2 pi sqrt(det S)); returns
+    (h, S, S^-1, K, P_post, log_norm)."""
+    dx = m[0] - now[0]
+    dy = m[1] - now[1]
+    r2 = wp.max(dx * dx + dy * dy, MIN_RANGE * MIN_RANGE)
+    r = wp.sqrt(r2)
+    H = mat22d(dx / r, dy / r, -dy / r2, dx / r2)
+    PHt = P @ wp.transpose(H)
+    S = H @ PHt + noise
+    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+    S_inv = mat22d(S[1, 1] / det, -S[0, 1] / det, -S[1, 0] / det, S[0, 0] / det)
+    K = PHt @ S_inv
+    P_post = P - (K @ S) @ wp.transpose(K)
+    P_post = f64(0.5) * (P_post + wp.transpose(P_post))
+    return vec2d(r, wp.atan2(dy, dx)), S, S_inv, K, P_post, -wp.log(f64(2.0) * PI * wp.sqrt(det))
+
+
+@wp.func
+def innovation(z: vec2d, h: vec2d) -> vec2d:
+    """nu = [z_d - h_d, wrap(z_theta - h_theta)]."""
+    return vec2d(z[0] - h[0], wrap_angle(z[1] - h[1]))
+
+
+@wp.func
+def mahalanobis2(nu: vec2d, S_inv: mat22d) -> f64:
+    """d2 = nu^T S^-1 nu, in updater.pair_likelihoods' operation order."""
+    return (
+        S_inv[0, 0] * (nu[0] * nu[0])
+        + (S_inv[0, 1] + S_inv[1, 0]) * nu[0] * nu[1]
+        + S_inv[1, 1] * (nu[1] * nu[1])
+    )
 
 
 @wp.kernel
@@ -106,15 +192,8 @@ def predict_terms_kernel(
     P_post_out: wp.array(dtype=mat22d),
     log_norm_out: wp.array(dtype=f64),
 ):
-    """Prediction (predictor.py) and per-component update terms (updater.component_terms).
-
-    Reflector: u_check = d / r, u = [-u_check_y, u_check_x], v = ue - ue_prev, t = v^T u,
-    f(m) = m + t u, F = I - (t / r) u_check u^T [- (v^T u_check / r) u u^T if exact];
-    P = F P F^T; w = P_S w. Scatterer: m and P unchanged.
-    Terms at the new UE: h = [r, atan2(dy, dx)], H = [[dx/r, dy/r], [-dy/r^2, dx/r^2]],
-    S = H P H^T + Sigma, K = P H^T S^-1, P_post = sym(P - K S K^T),
-    log_norm = -log(2 pi sqrt(det S)).
-    """
+    """Prediction (predictor.py, :func:`predict_component`, w = P_S w) and per-component
+    update terms (updater.component_terms, :func:`update_terms`) of component k."""
     k = wp.tid()
     if not used(comp_off, k):
         return
@@ -123,53 +202,17 @@ def predict_terms_kernel(
     prev = now
     if has_prev[b] != 0:
         prev = ue_prev[b]
-    m = means[k]
-    P = covs[k]
-    if types[k] == REFLECTOR:
-        dx = m[0] - prev[0]
-        dy = m[1] - prev[1]
-        r = wp.max(wp.sqrt(dx * dx + dy * dy), MIN_RANGE)
-        c0 = dx / r
-        c1 = dy / r
-        u0 = -c1
-        u1 = c0
-        v0 = now[0] - prev[0]
-        v1 = now[1] - prev[1]
-        t = u0 * v0 + u1 * v1
-        m = vec2d(m[0] + t * u0, m[1] + t * u1)
-        a = t / r
-        F = mat22d(
-            f64(1.0) - a * (c0 * u0), f64(0.0) - a * (c0 * u1),
-            f64(0.0) - a * (c1 * u0), f64(1.0) - a * (c1 * u1),
-        )  # fmt: skip
-        if exact != 0:
-            e = (c0 * v0 + c1 * v1) / r
-            F = mat22d(
-                F[0, 0] - e * (u0 * u0), F[0, 1] - e * (u0 * u1),
-                F[1, 0] - e * (u1 * u0), F[1, 1] - e * (u1 * u1),
-            )  # fmt: skip
-        P = (F @ P) @ wp.transpose(F)
+    m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
     w_pred[k] = survival * weights[k]
     m_pred[k] = m
     P_pred[k] = P
-
-    dx = m[0] - now[0]
-    dy = m[1] - now[1]
-    r2 = wp.max(dx * dx + dy * dy, MIN_RANGE * MIN_RANGE)
-    r = wp.sqrt(r2)
-    h_out[k] = vec2d(r, wp.atan2(dy, dx))
-    H = mat22d(dx / r, dy / r, -dy / r2, dx / r2)
-    PHt = P @ wp.transpose(H)
-    S = H @ PHt + noise
-    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-    S_inv = mat22d(S[1, 1] / det, -S[0, 1] / det, -S[1, 0] / det, S[0, 0] / det)
-    K = PHt @ S_inv
-    P_post = P - (K @ S) @ wp.transpose(K)
+    h, S, S_inv, K, P_post, log_norm = update_terms(m, P, now, noise)
+    h_out[k] = h
     S_out[k] = S
     S_inv_out[k] = S_inv
     K_out[k] = K
-    P_post_out[k] = f64(0.5) * (P_post + wp.transpose(P_post))
-    log_norm_out[k] = -wp.log(f64(2.0) * PI * wp.sqrt(det))
+    P_post_out[k] = P_post
+    log_norm_out[k] = log_norm
 
 
 @wp.kernel
@@ -225,12 +268,10 @@ def pair_kernel(
     Si = S_inv[i]
     for m in range(n):
         t = t0 + m
-        z = detections[d0 + m]
-        nu0 = z[0] - hz[0]
-        nu1 = wrap_angle(z[1] - hz[1])
-        d2 = Si[0, 0] * (nu0 * nu0) + (Si[0, 1] + Si[1, 0]) * nu0 * nu1 + Si[1, 1] * (nu1 * nu1)
+        nu = innovation(detections[d0 + m], hz)
+        d2 = mahalanobis2(nu, Si)
         q = wp.exp(log_norm[i] - f64(0.5) * d2)
-        nu_out[t] = vec2d(nu0, nu1)
+        nu_out[t] = nu
         d2_out[t] = d2
         q_out[t] = q
         if d2 <= gate_threshold:

@@ -9,11 +9,14 @@ import warp as wp
 from radarmap.filter.birth import MeasurementDrivenBirth
 from radarmap.filter.config import PhdConfig
 from radarmap.filter.mixture import GaussianMixture
+from radarmap.filter.models import wrap_angle
 from radarmap.filter.phd import FilterState, NumpyBatchStepper
 from radarmap.filter.predictor import PhdPredictor
 from radarmap.filter.reducer import MixtureReducer
 from radarmap.filter.updater import PhdUpdater, component_terms, pair_likelihoods
 from radarmap.kernels import batch as kb
+from radarmap.kernels import fused_step
+from radarmap.kernels import phd_kernels as K  # noqa: N812
 from radarmap.kernels.synthetic import corridor_walk, dense_batch, with_empty_ues
 
 DEVICE = "cpu"
@@ -145,6 +148,33 @@ def test_pair_kernel_matches_numpy(per_component: bool) -> None:
     assert n_gated > 10
 
 
+@wp.kernel
+def _wrap_kernel(a: wp.array(dtype=wp.float64), out: wp.array(dtype=wp.float64)):
+    k = wp.tid()
+    out[k] = K.wrap_angle(a[k])
+
+
+def test_wrap_angle_equals_numpy_bit_for_bit() -> None:
+    """The fast ranges, their edges and fmod's range outside them, against models.wrap_angle."""
+    rng = np.random.default_rng(3)
+    two_pi = 2.0 * np.pi
+    edges = np.array([-3, -2, -1, 0, 1, 2, 3, 5]) * np.pi
+    a = np.concatenate(
+        [
+            rng.uniform(-2 * two_pi, 2 * two_pi, 20000),
+            rng.uniform(-1e4, 1e4, 2000),
+            edges,
+            np.nextafter(edges, np.inf),
+            np.nextafter(edges, -np.inf),
+            edges - np.pi + two_pi * np.array([-1, 0, 1, 2, 3, 4, 5, 6]),
+        ]
+    )
+    out = wp.empty(len(a), dtype=wp.float64, device=DEVICE)
+    wp.launch(_wrap_kernel, dim=len(a), inputs=[wp.array(a, dtype=wp.float64, device=DEVICE), out],
+              device=DEVICE)  # fmt: skip
+    np.testing.assert_array_equal(out.numpy(), wrap_angle(a))
+
+
 def test_wrap_angle_at_the_seam() -> None:
     """Detections and components on both sides of azimuth +-pi wrap like numpy's."""
     ue = np.zeros((1, 2))
@@ -258,13 +288,35 @@ def test_births_match_numpy() -> None:
         assert ids_d.numpy()[b] == next_ids[b] + n_birth.numpy()[b]
 
 
-def run_both(config: PhdConfig, steps, states=None, parallel_reduce: bool | None = None):
+PATHS = {
+    "fused-1-lane": {"fused": True, "block_dim": 1},
+    "fused-8-lanes": {"fused": True, "block_dim": 8},
+    "multi-launch": {"fused": False},
+}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _cpu_blocks():
+    """Lets the fused kernel run blocks of several lanes (fibers) on the CPU device."""
+    before = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = True
+    yield
+    wp.config.enable_cpu_blocks = before
+
+
+def run_both(
+    config: PhdConfig,
+    steps,
+    states=None,
+    parallel_reduce: bool | None = None,
+    path: str = "fused-1-lane",
+):
     """Run numpy and Warp steppers side by side; assert equal results at every step."""
     B = len(steps[0][0])
     ref_states = states or [FilterState() for _ in range(B)]
     got_states = copy.deepcopy(ref_states)
     ref_stepper = NumpyBatchStepper(config)
-    got_stepper = kb.WarpBatchStepper(config, DEVICE, parallel_reduce)
+    got_stepper = kb.WarpBatchStepper(config, DEVICE, parallel_reduce, **PATHS[path])
     for ue, dets in steps:
         ref = ref_stepper.step(ref_states, ue, dets)
         got = got_stepper.step(got_states, ue, dets)
@@ -289,18 +341,69 @@ def run_both(config: PhdConfig, steps, states=None, parallel_reduce: bool | None
     ],
     ids=["paper-defaults", "paper-jacobian-cap6"],
 )
-def test_whole_step_corridor(config: PhdConfig) -> None:
-    states = run_both(config, corridor_walk(5, 10, seed=6, clutter=3))
+@pytest.mark.parametrize("path", list(PATHS))
+def test_whole_step_corridor(config: PhdConfig, path: str) -> None:
+    states = run_both(config, corridor_walk(5, 10, seed=6, clutter=3), path=path)
     assert sum(len(s.mixture) for s in states) > 20
 
 
-def test_whole_step_empty_ues() -> None:
+@pytest.mark.parametrize("path", list(PATHS))
+def test_whole_step_empty_ues(path: str) -> None:
     """UEs without components, without detections, or without both, beside normal ones."""
-    run_both(PhdConfig(), with_empty_ues(corridor_walk(4, 4, seed=7)))
+    run_both(PhdConfig(), with_empty_ues(corridor_walk(4, 4, seed=7)), path=path)
 
 
-def test_whole_step_single_ue() -> None:
-    run_both(PhdConfig(), corridor_walk(1, 8, seed=8))
+@pytest.mark.parametrize("path", list(PATHS))
+def test_whole_step_single_ue(path: str) -> None:
+    run_both(PhdConfig(), corridor_walk(1, 8, seed=8), path=path)
+
+
+@pytest.mark.parametrize("block_dim", [1, 8])
+def test_fused_step_dense_and_slot_growth(block_dim: int) -> None:
+    """Dense UEs (J = 50, M = 30, ~80 candidates each) through a fused slot far too small at
+    first: the step is redone with the slot it needed, no multi-launch fallback runs, and
+    every step equals numpy's."""
+    states, ue, dets = dense_batch(6, 50, 30, seed=13)
+    capacity = kb.StepCapacity(fused_slot=8)
+    batch = kb.DeviceMixtureBatch.from_states(
+        states, device=DEVICE, capacity=capacity, block_dim=block_dim
+    )
+    det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])])
+    ref = copy.deepcopy(states)
+    stepper = NumpyBatchStepper()
+    for k in range(3):
+        drift = [z + np.array([0.02 * k, 0.0]) for z in dets]
+        results = stepper.step(ref, ue + 0.2 * k, drift)
+        out = batch.step(ue + 0.2 * k, det_off, np.concatenate(drift))
+        np.testing.assert_array_equal(
+            out.posterior_count.numpy(), [len(r.posterior) for r in results]
+        )
+        np.testing.assert_array_equal(
+            out.gated.numpy().astype(bool), np.concatenate([r.gated for r in results])
+        )
+        for r, t in zip(ref, batch.to_states(), strict=True):
+            same_mixture(r.mixture, t.mixture)
+            assert (r.next_birth_id, r.steps) == (t.next_birth_id, t.steps)
+    assert 60 < capacity.fused_slot <= fused_step.CAND_SLOT
+    assert capacity.pairs == 0  # the multi-launch step never ran
+
+
+def test_fused_step_falls_back_for_ues_beyond_its_limits() -> None:
+    """A UE of more candidates than a slot holds, or of more than 128 detections, sends the
+    whole batch through the multi-launch step, which equals numpy's."""
+    big, ue_big, dets_big = dense_batch(1, 200, 60, seed=9)
+    small, ue_small, dets_small = dense_batch(1, 3, 140, seed=14)
+    states = big + small
+    ue = np.concatenate([ue_big, ue_small])
+    for dets in ([*dets_big, np.zeros((0, 2))], [np.zeros((0, 2)), *dets_small]):
+        stepper = kb.WarpBatchStepper(device=DEVICE)
+        got, ref = copy.deepcopy(states), copy.deepcopy(states)
+        results = NumpyBatchStepper().step(ref, ue, dets)
+        outs = stepper.step(got, ue, dets)
+        for r, g in zip(results, outs, strict=True):
+            same_mixture(r.posterior, g.posterior)
+            same_mixture(r.births, g.births)
+        assert stepper.capacity.pairs > 0  # the multi-launch step ran
 
 
 @pytest.mark.parametrize("parallel", [False, True], ids=["per-ue", "parallel"])
@@ -311,7 +414,7 @@ def test_whole_step_ues_far_apart_in_size(parallel: bool) -> None:
     ue = np.concatenate([ue_big, ue_small, [[3.0, 4.0]]])
     dets = dets_big + dets_small + [np.array([[2.0, 0.5]])]
     drift = [(ue + 0.3 * k, [z + np.array([0.01 * k, 0.0]) for z in dets]) for k in range(3)]
-    run_both(PhdConfig(), drift, states, parallel)
+    run_both(PhdConfig(), drift, states, parallel, path="multi-launch")
 
 
 @pytest.mark.parametrize(
@@ -321,7 +424,9 @@ def test_whole_step_ues_far_apart_in_size(parallel: bool) -> None:
 )
 def test_whole_step_parallel_reduce(config: PhdConfig) -> None:
     """The parallel reduction (the CUDA default) in whole steps on the CPU device."""
-    states = run_both(config, corridor_walk(5, 10, seed=6, clutter=3), parallel_reduce=True)
+    states = run_both(
+        config, corridor_walk(5, 10, seed=6, clutter=3), parallel_reduce=True, path="multi-launch"
+    )
     assert sum(len(s.mixture) for s in states) > 20
 
 
@@ -331,7 +436,7 @@ def test_device_step_redone_when_out_of_capacity() -> None:
     states, ue, dets = dense_batch(4, 30, 12, seed=12)
     det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
     capacity = kb.StepCapacity(pairs=5, candidates=5)
-    batch = kb.DeviceMixtureBatch.from_states(states, device=DEVICE, capacity=capacity)
+    batch = kb.DeviceMixtureBatch.from_states(states, device=DEVICE, capacity=capacity, fused=False)
     args = (
         wp.array(ue, dtype=wp.vec2d, device=DEVICE),
         wp.array(det_off, dtype=wp.int32, device=DEVICE),

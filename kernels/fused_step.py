@@ -1,0 +1,378 @@
+# ruff: noqa: UP018, RUF046  (Warp needs int(0) to declare a variable mutated in a dynamic loop)
+"""The whole EK-PHD step of a UE in one block: one launch for a ragged batch of UEs (float64).
+
+``fused_step_kernel`` is launched tiled, one block per UE b; the block's lanes share the
+stages of :mod:`radarmap.kernels.phd_kernels` (same operation order, so the results equal the
+multi-launch step and the numpy stepper to rounding) and meet at a barrier between stages:
+
+1. lanes over components i: prediction, update terms, gate bits g_ij = d2_ij <= T_G;
+2. lanes over detections j: denominator lambda_c + sum_i P_D w_i q_ij (gated i, in order);
+3. lanes over components: the missed copy, then the posterior of each gated pair (row-major);
+4. lanes over candidates: prune and rank by weight (stable, descending);
+5. lanes over (candidate, 64-bit word): the merge-gate bit rows; one lane picks the heads;
+6. lanes over clusters: moment matching, the cap, the write to UE b's padded output slot;
+7. lanes over detections: births of the ungated detections after the posterior.
+
+Only the gated pairs' likelihoods are evaluated (a pair outside the gate adds an exact 0 to
+the denominator) and nothing per pair is stored but one gate bit, so a step reads its inputs,
+writes its outputs and keeps its candidates in per-UE scratch slots of ``CAND_SLOT`` rows.
+A UE with more candidates than a slot holds, or with more than ``GATE_WORDS * 64``
+detections, sets ``status[0]`` and writes nothing; the caller then runs the multi-launch
+step (see batch.DeviceMixtureBatch).
+The block's per-UE state changes (UE position, birth ids, step count) are committed by
+``commit_kernel`` after the output is compacted, only when no UE overflowed.
+"""
+
+import warp as wp
+
+from radarmap.kernels.phd_kernels import (
+    MERGE_WORDS,
+    ONE,
+    f64,
+    i32,
+    i64,
+    innovation,
+    inverse22,
+    mahalanobis2,
+    mat22d,
+    merge_distance2,
+    overflowed,
+    predict_component,
+    update_terms,
+    vec2d,
+)
+
+wp.set_module_options({"enable_backward": False})
+
+CAND_SLOT = wp.constant(64 * MERGE_WORDS)  # candidates per UE (the parallel merge's limit)
+GATE_WORDS = wp.constant(2)  # 64-bit gate words per component: UEs of up to 128 detections
+BLOCK_DIM_CUDA = 64
+
+
+@wp.func_native("WP_TILE_SYNC();")
+def barrier(): ...
+
+
+@wp.func
+def bit_set(words: wp.array2d(dtype=wp.uint64), row: int, c: int) -> bool:
+    """Whether bit c of row ``row`` is set."""
+    return ((words[row, c // 64] >> wp.uint64(c % 64)) & ONE) != wp.uint64(0)
+
+
+@wp.kernel
+def fused_step_kernel(
+    comp_off: wp.array(dtype=i32),
+    weights: wp.array(dtype=f64),
+    means: wp.array(dtype=vec2d),
+    covs: wp.array(dtype=mat22d),
+    types: wp.array(dtype=i32),
+    birth_ids: wp.array(dtype=i64),
+    ue_prev: wp.array(dtype=vec2d),
+    has_prev: wp.array(dtype=i32),
+    ue: wp.array(dtype=vec2d),
+    det_off: wp.array(dtype=i32),
+    detections: wp.array(dtype=vec2d),
+    next_birth_id: wp.array(dtype=i64),
+    noise: mat22d,
+    survival: f64,
+    exact: i32,
+    gate_threshold: f64,
+    detection_probability: f64,
+    clutter: f64,
+    prune_threshold: f64,
+    merge_threshold: f64,
+    max_components: int,
+    birth_weight: f64,
+    cand_slot: int,
+    # per-component scratch (comp_off layout)
+    w_pred: wp.array(dtype=f64),
+    h_pred: wp.array(dtype=vec2d),
+    S_inv: wp.array(dtype=mat22d),
+    log_norm: wp.array(dtype=f64),
+    gate_bits: wp.array2d(dtype=wp.uint64),
+    gate_count: wp.array(dtype=i32),
+    # per-detection scratch (det_off layout)
+    denom: wp.array(dtype=f64),
+    # per-UE candidate slots: rows b * cand_slot ... (b + 1) * cand_slot
+    cw: wp.array(dtype=f64),
+    cm: wp.array(dtype=vec2d),
+    cP: wp.array(dtype=mat22d),
+    cP_inv: wp.array(dtype=mat22d),
+    ctype: wp.array(dtype=i32),
+    cbid: wp.array(dtype=i64),
+    sorted_cand: wp.array(dtype=i32),
+    rows: wp.array2d(dtype=wp.uint64),
+    heads: wp.array(dtype=i32),
+    sw: wp.array(dtype=f64),
+    sm: wp.array(dtype=vec2d),
+    sP: wp.array(dtype=mat22d),
+    keep: wp.array(dtype=i32),
+    # per-UE scratch
+    absorbed: wp.array2d(dtype=wp.uint64),
+    n_heads: wp.array(dtype=i32),
+    # outputs: [overflow, largest candidate count], per detection, UE b's padded slot, per UE
+    status: wp.array(dtype=i32),
+    det_gated: wp.array(dtype=i32),
+    ow: wp.array(dtype=f64),
+    om: wp.array(dtype=vec2d),
+    oP: wp.array(dtype=mat22d),
+    otype: wp.array(dtype=i32),
+    obid: wp.array(dtype=i64),
+    post_count: wp.array(dtype=i32),
+    birth_count: wp.array(dtype=i32),
+    total_count: wp.array(dtype=i32),
+    next_birth_out: wp.array(dtype=i64),
+):
+    """One EK-PHD step of UE b (the stages of the module docstring). Every lane reaches every
+    barrier: a lane with nothing to do in a stage skips its loop, none returns early."""
+    b, lane = wp.tid()
+    lanes = wp.block_dim()
+    c0 = comp_off[b]
+    J = comp_off[b + 1] - c0
+    d0 = det_off[b]
+    M = det_off[b + 1] - d0
+    now = ue[b]
+    prev = now
+    if has_prev[b] != 0:
+        prev = ue_prev[b]
+    base = b * cand_slot
+    slot = b * max_components + 2 * d0  # phd_kernels.slot_kernel
+    fits = M <= GATE_WORDS * 64
+
+    # 1. per component: prediction, update terms and gate bits (phd_kernels.pair_kernel)
+    if fits:
+        for i in range(lane, J, lanes):
+            k = c0 + i
+            m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
+            h, _S, Si, _K, _P_post, ln = update_terms(m, P, now, noise)
+            w_pred[k] = survival * weights[k]
+            h_pred[k] = h
+            S_inv[k] = Si
+            log_norm[k] = ln
+            n_gated = int(0)
+            for w in range(GATE_WORDS):
+                bits = wp.uint64(0)
+                for j in range(64 * w, wp.min(64 * w + 64, M)):
+                    if mahalanobis2(innovation(detections[d0 + j], h), Si) <= gate_threshold:
+                        bits = bits | (ONE << wp.uint64(j - 64 * w))
+                        n_gated = n_gated + 1
+                gate_bits[k, w] = bits
+            gate_count[k] = n_gated
+    barrier()
+
+    n_cand = J
+    if fits:
+        for i in range(J):
+            n_cand = n_cand + gate_count[c0 + i]
+    ok = fits and n_cand <= cand_slot
+    if lane == 0:
+        wp.atomic_max(status, 1, n_cand)
+        if not ok:
+            status[0] = 1
+
+    # 2. per detection: lambda_c + sum_i P_D w_i q_ij over the gated i (detection_norm_kernel)
+    if ok:
+        for j in range(lane, M, lanes):
+            z = detections[d0 + j]
+            s = f64(0.0)
+            g = int(0)
+            for i in range(J):
+                k = c0 + i
+                if bit_set(gate_bits, k, j):
+                    d2 = mahalanobis2(innovation(z, h_pred[k]), S_inv[k])
+                    s = s + detection_probability * w_pred[k] * wp.exp(log_norm[k] - f64(0.5) * d2)
+                    g = 1
+            denom[d0 + j] = clutter + s
+            det_gated[d0 + j] = g
+    barrier()
+
+    # 3. per component: the missed copy, then the gated pairs' posteriors (missed_kernel,
+    # detected_kernel); the terms are recomputed rather than stored
+    if ok:
+        for i in range(lane, J, lanes):
+            k = c0 + i
+            m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
+            h, _S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
+            wi = w_pred[k]
+            pos = base + i
+            cw[pos] = (f64(1.0) - detection_probability) * wi
+            cm[pos] = m
+            cP[pos] = P
+            cP_inv[pos] = inverse22(P)
+            ctype[pos] = types[k]
+            cbid[pos] = birth_ids[k]
+            pos = base + J
+            for e in range(i):
+                pos = pos + gate_count[c0 + e]
+            P_post_inv = inverse22(P_post)
+            for j in range(M):
+                if bit_set(gate_bits, k, j):
+                    nu = innovation(detections[d0 + j], h)
+                    q = wp.exp(ln - f64(0.5) * mahalanobis2(nu, Si))
+                    cw[pos] = detection_probability * wi * q / denom[d0 + j]
+                    cm[pos] = vec2d(
+                        m[0] + (Kg[0, 0] * nu[0] + Kg[0, 1] * nu[1]),
+                        m[1] + (Kg[1, 0] * nu[0] + Kg[1, 1] * nu[1]),
+                    )
+                    cP[pos] = P_post
+                    cP_inv[pos] = P_post_inv
+                    ctype[pos] = types[k]
+                    cbid[pos] = birth_ids[k]
+                    pos = pos + 1
+    barrier()
+
+    # 4. per candidate: prune, stable rank by weight descending (prune_rank_kernel)
+    n = int(0)
+    if ok:
+        for e in range(n_cand):
+            if cw[base + e] >= prune_threshold:
+                n = n + 1
+        for k in range(lane, n_cand, lanes):
+            wk = cw[base + k]
+            if wk >= prune_threshold:
+                rank = int(0)
+                for e in range(n_cand):
+                    we = cw[base + e]
+                    if we >= prune_threshold and (we > wk or (we == wk and e < k)):
+                        rank = rank + 1
+                sorted_cand[base + rank] = base + k
+    barrier()
+
+    # 5. merge-gate bit rows per (sorted position, word) (merge_rows_kernel), then the heads
+    if ok:
+        n_words = (n + 63) // 64  # words past the last candidate stay unread
+        for t in range(lane, n * n_words, lanes):
+            a = t // n_words
+            lo = 64 * (t % n_words)
+            head = sorted_cand[base + a]
+            mj = cm[head]
+            tj = ctype[head]
+            bits = wp.uint64(0)
+            for c in range(wp.max(lo, a + 1), wp.min(lo + 64, n)):
+                ii = sorted_cand[base + c]
+                if ctype[ii] == tj:
+                    if merge_distance2(cm[ii] - mj, cP_inv[ii]) <= merge_threshold:
+                        bits = bits | (ONE << wp.uint64(c - lo))
+            rows[base + a, t % n_words] = bits
+    barrier()
+    if ok and lane == 0:  # merge_heads_kernel
+        for w in range(MERGE_WORDS):
+            absorbed[b, w] = wp.uint64(0)
+        n_h = int(0)
+        for a in range(n):
+            if not bit_set(absorbed, b, a):
+                heads[base + n_h] = a
+                for w in range((n + 63) // 64):
+                    r = rows[base + a, w]
+                    rows[base + a, w] = r & ~absorbed[b, w]
+                    absorbed[b, w] = absorbed[b, w] | r
+                n_h = n_h + 1
+        n_heads[b] = n_h
+    barrier()
+
+    # 6. per cluster: moment matching (merge_clusters_kernel), the cap, the write
+    nh = int(0)
+    if ok:
+        nh = n_heads[b]
+        for hc in range(lane, nh, lanes):
+            a = heads[base + hc]
+            if nh == n:
+                ii = sorted_cand[base + a]
+                sw[base + hc] = cw[ii]
+                sm[base + hc] = cm[ii]
+                sP[base + hc] = cP[ii]
+            else:
+                row = base + a
+                wsum = f64(0.0)
+                mu = vec2d(f64(0.0), f64(0.0))
+                for c in range(a, n):
+                    if c == a or bit_set(rows, row, c):
+                        ii = sorted_cand[base + c]
+                        wsum = wsum + cw[ii]
+                        mu = mu + cw[ii] * cm[ii]
+                mu = mu / wsum
+                P = mat22d(f64(0.0), f64(0.0), f64(0.0), f64(0.0))
+                for c in range(a, n):
+                    if c == a or bit_set(rows, row, c):
+                        ii = sorted_cand[base + c]
+                        dm = cm[ii] - mu
+                        P = P + cw[ii] * (cP[ii] + wp.outer(dm, dm))
+                sw[base + hc] = wsum
+                sm[base + hc] = mu
+                sP[base + hc] = P / wsum
+    barrier()
+    if ok:  # cap_keep_kernel
+        for hc in range(lane, nh, lanes):
+            rank = int(0)
+            if nh > max_components:
+                wc = sw[base + hc]
+                for e in range(nh):
+                    we = sw[base + e]
+                    if we > wc or (we == wc and e < hc):
+                        rank = rank + 1
+            keep[base + hc] = wp.where(rank < max_components, 1, 0)
+    barrier()
+    post = wp.min(nh, max_components)
+    if ok:  # cap_write_kernel
+        for hc in range(lane, nh, lanes):
+            if keep[base + hc] != 0:
+                dst = slot
+                for e in range(hc):
+                    dst = dst + keep[base + e]
+                first = sorted_cand[base + heads[base + hc]]
+                ow[dst] = sw[base + hc]
+                om[dst] = sm[base + hc]
+                oP[dst] = sP[base + hc]
+                otype[dst] = ctype[first]
+                obid[dst] = cbid[first]
+
+        # 7. per detection: births of the ungated ones after the posterior (births_kernel)
+        n_birth = int(0)
+        for j in range(M):
+            if det_gated[d0 + j] == 0:
+                n_birth = n_birth + 1
+        bid0 = next_birth_id[b]
+        for j in range(lane, M, lanes):
+            if det_gated[d0 + j] == 0:
+                rank = int(0)
+                for e in range(j):
+                    if det_gated[d0 + e] == 0:
+                        rank = rank + 1
+                z = detections[d0 + j]
+                cz = wp.cos(z[1])
+                sz = wp.sin(z[1])
+                m = vec2d(now[0] + z[0] * cz, now[1] + z[0] * sz)
+                G = mat22d(cz, -z[0] * sz, sz, z[0] * cz)
+                P = (G @ noise) @ wp.transpose(G)
+                for blk in range(2):
+                    dst_b = slot + post + blk * n_birth + rank
+                    ow[dst_b] = birth_weight
+                    om[dst_b] = m
+                    oP[dst_b] = P
+                    otype[dst_b] = blk
+                    obid[dst_b] = bid0 + wp.int64(rank)
+        if lane == 0:
+            post_count[b] = post
+            birth_count[b] = n_birth
+            total_count[b] = post + 2 * n_birth
+            next_birth_out[b] = bid0 + wp.int64(n_birth)
+
+
+@wp.kernel
+def commit_kernel(
+    ue: wp.array(dtype=vec2d),
+    next_birth_out: wp.array(dtype=i64),
+    status: wp.array(dtype=i32),
+    ue_prev: wp.array(dtype=vec2d),
+    has_prev: wp.array(dtype=i32),
+    next_birth_id: wp.array(dtype=i64),
+    steps: wp.array(dtype=i64),
+):
+    """After a fused step that did not overflow: ue_prev = ue, birth ids advanced, steps += 1."""
+    b = wp.tid()
+    if overflowed(status):
+        return
+    ue_prev[b] = ue[b]
+    has_prev[b] = 1
+    next_birth_id[b] = next_birth_out[b]
+    steps[b] = steps[b] + wp.int64(1)
