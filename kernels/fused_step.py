@@ -28,18 +28,25 @@ import warp as wp
 from radarmap.kernels.phd_kernels import (
     MERGE_WORDS,
     ONE,
+    birth_component,
+    cap_keep,
+    cluster_moments,
     f64,
     i32,
     i64,
     innovation,
     inverse22,
+    is_member,
     mahalanobis2,
     mat22d,
-    merge_distance2,
+    merge_row_word,
     overflowed,
+    pick_heads,
+    posterior_mean,
     predict_component,
     update_terms,
     vec2d,
+    weight_rank,
 )
 
 wp.set_module_options({"enable_backward": False})
@@ -51,12 +58,6 @@ BLOCK_DIM_CUDA = 64
 
 @wp.func_native("WP_TILE_SYNC();")
 def barrier(): ...
-
-
-@wp.func
-def bit_set(words: wp.array2d(dtype=wp.uint64), row: int, c: int) -> bool:
-    """Whether bit c of row ``row`` is set."""
-    return ((words[row, c // 64] >> wp.uint64(c % 64)) & ONE) != wp.uint64(0)
 
 
 @wp.kernel
@@ -178,7 +179,7 @@ def fused_step_kernel(
             g = int(0)
             for i in range(J):
                 k = c0 + i
-                if bit_set(gate_bits, k, j):
+                if is_member(gate_bits, k, j):
                     d2 = mahalanobis2(innovation(z, h_pred[k]), S_inv[k])
                     s = s + detection_probability * w_pred[k] * wp.exp(log_norm[k] - f64(0.5) * d2)
                     g = 1
@@ -206,14 +207,11 @@ def fused_step_kernel(
                 pos = pos + gate_count[c0 + e]
             P_post_inv = inverse22(P_post)
             for j in range(M):
-                if bit_set(gate_bits, k, j):
+                if is_member(gate_bits, k, j):
                     nu = innovation(detections[d0 + j], h)
                     q = wp.exp(ln - f64(0.5) * mahalanobis2(nu, Si))
                     cw[pos] = detection_probability * wi * q / denom[d0 + j]
-                    cm[pos] = vec2d(
-                        m[0] + (Kg[0, 0] * nu[0] + Kg[0, 1] * nu[1]),
-                        m[1] + (Kg[1, 0] * nu[0] + Kg[1, 1] * nu[1]),
-                    )
+                    cm[pos] = posterior_mean(m, Kg, nu)
                     cP[pos] = P_post
                     cP_inv[pos] = P_post_inv
                     ctype[pos] = types[k]
@@ -228,13 +226,8 @@ def fused_step_kernel(
             if cw[base + e] >= prune_threshold:
                 n = n + 1
         for k in range(lane, n_cand, lanes):
-            wk = cw[base + k]
-            if wk >= prune_threshold:
-                rank = int(0)
-                for e in range(n_cand):
-                    we = cw[base + e]
-                    if we >= prune_threshold and (we > wk or (we == wk and e < k)):
-                        rank = rank + 1
+            if cw[base + k] >= prune_threshold:
+                rank, _n = weight_rank(cw, base, base + n_cand, base + k, prune_threshold)
                 sorted_cand[base + rank] = base + k
     barrier()
 
@@ -243,31 +236,12 @@ def fused_step_kernel(
         n_words = (n + 63) // 64  # words past the last candidate stay unread
         for t in range(lane, n * n_words, lanes):
             a = t // n_words
-            lo = 64 * (t % n_words)
-            head = sorted_cand[base + a]
-            mj = cm[head]
-            tj = ctype[head]
-            bits = wp.uint64(0)
-            for c in range(wp.max(lo, a + 1), wp.min(lo + 64, n)):
-                ii = sorted_cand[base + c]
-                if ctype[ii] == tj:
-                    if merge_distance2(cm[ii] - mj, cP_inv[ii]) <= merge_threshold:
-                        bits = bits | (ONE << wp.uint64(c - lo))
-            rows[base + a, t % n_words] = bits
+            rows[base + a, t % n_words] = merge_row_word(
+                sorted_cand, base, a, t % n_words, n, cm, cP_inv, ctype, merge_threshold
+            )
     barrier()
-    if ok and lane == 0:  # merge_heads_kernel
-        for w in range(MERGE_WORDS):
-            absorbed[b, w] = wp.uint64(0)
-        n_h = int(0)
-        for a in range(n):
-            if not bit_set(absorbed, b, a):
-                heads[base + n_h] = a
-                for w in range((n + 63) // 64):
-                    r = rows[base + a, w]
-                    rows[base + a, w] = r & ~absorbed[b, w]
-                    absorbed[b, w] = absorbed[b, w] | r
-                n_h = n_h + 1
-        n_heads[b] = n_h
+    if ok and lane == 0:
+        n_heads[b] = pick_heads(rows, absorbed, b, base, n, (n + 63) // 64, heads)
     barrier()
 
     # 6. per cluster: moment matching (merge_clusters_kernel), the cap, the write
@@ -282,35 +256,14 @@ def fused_step_kernel(
                 sm[base + hc] = cm[ii]
                 sP[base + hc] = cP[ii]
             else:
-                row = base + a
-                wsum = f64(0.0)
-                mu = vec2d(f64(0.0), f64(0.0))
-                for c in range(a, n):
-                    if c == a or bit_set(rows, row, c):
-                        ii = sorted_cand[base + c]
-                        wsum = wsum + cw[ii]
-                        mu = mu + cw[ii] * cm[ii]
-                mu = mu / wsum
-                P = mat22d(f64(0.0), f64(0.0), f64(0.0), f64(0.0))
-                for c in range(a, n):
-                    if c == a or bit_set(rows, row, c):
-                        ii = sorted_cand[base + c]
-                        dm = cm[ii] - mu
-                        P = P + cw[ii] * (cP[ii] + wp.outer(dm, dm))
+                wsum, mu, P = cluster_moments(rows, sorted_cand, base, a, n, cw, cm, cP)
                 sw[base + hc] = wsum
                 sm[base + hc] = mu
-                sP[base + hc] = P / wsum
+                sP[base + hc] = P
     barrier()
     if ok:  # cap_keep_kernel
         for hc in range(lane, nh, lanes):
-            rank = int(0)
-            if nh > max_components:
-                wc = sw[base + hc]
-                for e in range(nh):
-                    we = sw[base + e]
-                    if we > wc or (we == wc and e < hc):
-                        rank = rank + 1
-            keep[base + hc] = wp.where(rank < max_components, 1, 0)
+            keep[base + hc] = cap_keep(sw, base, nh, hc, max_components)
     barrier()
     post = wp.min(nh, max_components)
     if ok:  # cap_write_kernel
@@ -338,12 +291,7 @@ def fused_step_kernel(
                 for e in range(j):
                     if det_gated[d0 + e] == 0:
                         rank = rank + 1
-                z = detections[d0 + j]
-                cz = wp.cos(z[1])
-                sz = wp.sin(z[1])
-                m = vec2d(now[0] + z[0] * cz, now[1] + z[0] * sz)
-                G = mat22d(cz, -z[0] * sz, sz, z[0] * cz)
-                P = (G @ noise) @ wp.transpose(G)
+                m, P = birth_component(detections[d0 + j], now, noise)
                 for blk in range(2):
                     dst_b = slot + post + blk * n_birth + rank
                     ow[dst_b] = birth_weight

@@ -356,6 +356,14 @@ def missed_kernel(
     cbid[pos] = birth_ids[k]
 
 
+@wp.func
+def posterior_mean(m: vec2d, K: mat22d, nu: vec2d) -> vec2d:
+    """m + K nu, in updater.py's operation order."""
+    return vec2d(
+        m[0] + (K[0, 0] * nu[0] + K[0, 1] * nu[1]), m[1] + (K[1, 0] * nu[0] + K[1, 1] * nu[1])
+    )
+
+
 @wp.kernel
 def detected_kernel(
     pair_off: wp.array(dtype=i32),
@@ -388,13 +396,8 @@ def detected_kernel(
         return
     b, i, j = pair_indices(pair_off, comp_off, det_off, t)
     pos = cand_off[b] + (comp_off[b + 1] - comp_off[b]) + (gate_scan[t] - gate_scan[pair_off[b]])
-    Ki = K[i]
-    n = nu[t]
-    mi = m_pred[i]
     cw[pos] = numer[t] / denom[j]
-    cm[pos] = vec2d(
-        mi[0] + (Ki[0, 0] * n[0] + Ki[0, 1] * n[1]), mi[1] + (Ki[1, 0] * n[0] + Ki[1, 1] * n[1])
-    )
+    cm[pos] = posterior_mean(m_pred[i], K[i], nu[t])
     cP[pos] = P_post[i]
     ctype[pos] = types[i]
     cbid[pos] = birth_ids[i]
@@ -568,6 +571,24 @@ def is_member(rows: wp.array2d(dtype=wp.uint64), row: int, c: int) -> bool:
     return ((rows[row, c // 64] >> wp.uint64(c % 64)) & ONE) != wp.uint64(0)
 
 
+@wp.func
+def weight_rank(
+    cw: wp.array(dtype=f64), lo: int, hi: int, k: int, threshold: f64
+) -> tuple[int, int]:
+    """(rank of candidate k among the candidates lo..hi of weight >= threshold, heavier or as
+    heavy and earlier first; their number): the stable sort by weight descending."""
+    wk = cw[k]
+    rank = int(0)
+    n = int(0)
+    for e in range(lo, hi):
+        we = cw[e]
+        if we >= threshold:
+            n = n + 1
+            if we > wk or (we == wk and e < k):
+                rank = rank + 1
+    return rank, n
+
+
 @wp.kernel
 def prune_rank_kernel(
     cand_off: wp.array(dtype=i32),
@@ -588,19 +609,38 @@ def prune_rank_kernel(
         return
     b = owner(cand_off, k)
     base = cand_off[b]
-    wk = cw[k]
-    rank = int(0)
-    n = int(0)
-    for e in range(base, cand_off[b + 1]):
-        we = cw[e]
-        if we >= prune_threshold:
-            n = n + 1
-            if we > wk or (we == wk and e < k):
-                rank = rank + 1
-    if wk >= prune_threshold:
+    rank, n = weight_rank(cw, base, cand_off[b + 1], k, prune_threshold)
+    if cw[k] >= prune_threshold:
         sorted_cand[base + rank] = k
     if k == base:
         kept[b] = n
+
+
+@wp.func
+def merge_row_word(
+    sorted_cand: wp.array(dtype=i32),
+    base: int,
+    a: int,
+    w: int,
+    n: int,
+    cm: wp.array(dtype=vec2d),
+    cP_inv: wp.array(dtype=mat22d),
+    ctype: wp.array(dtype=i32),
+    merge_threshold: f64,
+) -> wp.uint64:
+    """Word w of sorted candidate a's merge row: bit c - 64 w for each later c < n of a's
+    type with (m_c - m_a)^T P_c^-1 (m_c - m_a) <= U (sorted positions from ``base``)."""
+    head = sorted_cand[base + a]
+    mj = cm[head]
+    tj = ctype[head]
+    lo = 64 * w
+    bits = wp.uint64(0)
+    for c in range(wp.max(lo, a + 1), wp.min(lo + 64, n)):
+        ii = sorted_cand[base + c]
+        if ctype[ii] == tj:
+            if merge_distance2(cm[ii] - mj, cP_inv[ii]) <= merge_threshold:
+                bits = bits | (ONE << wp.uint64(c - lo))
+    return bits
 
 
 @wp.kernel
@@ -629,17 +669,35 @@ def merge_rows_kernel(
     n = kept[b]
     if a >= n or n > MERGE_LIMIT:
         return
-    head = sorted_cand[k]
-    mj = cm[head]
-    tj = ctype[head]
-    lo = 64 * w
-    bits = wp.uint64(0)
-    for c in range(wp.max(lo, a + 1), wp.min(lo + 64, n)):
-        ii = sorted_cand[base + c]
-        if ctype[ii] == tj:
-            if merge_distance2(cm[ii] - mj, cP_inv[ii]) <= merge_threshold:
-                bits = bits | (ONE << wp.uint64(c - lo))
-    rows[k, w] = bits
+    rows[k, w] = merge_row_word(sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold)
+
+
+@wp.func
+def pick_heads(
+    rows: wp.array2d(dtype=wp.uint64),
+    absorbed: wp.array2d(dtype=wp.uint64),
+    b: int,
+    base: int,
+    n: int,
+    n_words: int,
+    heads: wp.array(dtype=i32),
+) -> int:
+    """The greedy cluster heads of UE b's n sorted candidates (rows from ``base``), on bit
+    sets of n_words words: in weight order, a candidate not absorbed by an earlier head is a
+    head; its row less the absorbed set becomes its members (rows overwritten) and joins the
+    absorbed set (absorbed[b] is scratch). Writes heads[base + h]; returns their number."""
+    for w in range(n_words):
+        absorbed[b, w] = wp.uint64(0)
+    h = int(0)
+    for a in range(n):
+        if not is_member(absorbed, b, a):
+            heads[base + h] = a
+            for w in range(n_words):
+                r = rows[base + a, w]
+                rows[base + a, w] = r & ~absorbed[b, w]
+                absorbed[b, w] = absorbed[b, w] | r
+            h = h + 1
+    return h
 
 
 @wp.kernel
@@ -668,20 +726,41 @@ def merge_heads_kernel(
     if n > MERGE_LIMIT:
         n_heads[b] = 0
         return
-    base = cand_off[b]
-    for w in range(MERGE_WORDS):
-        absorbed[b, w] = wp.uint64(0)
-    h = int(0)
-    for a in range(n):
-        if not is_member(absorbed, b, a):
-            heads[base + h] = a
-            for w in range(MERGE_WORDS):
-                r = rows[base + a, w]
-                rows[base + a, w] = r & ~absorbed[b, w]
-                absorbed[b, w] = absorbed[b, w] | r
-            h = h + 1
+    h = pick_heads(rows, absorbed, b, cand_off[b], n, MERGE_WORDS, heads)
     n_heads[b] = h
     out_count[b] = wp.min(h, max_components)
+
+
+@wp.func
+def cluster_moments(
+    rows: wp.array2d(dtype=wp.uint64),
+    sorted_cand: wp.array(dtype=i32),
+    base: int,
+    a: int,
+    n: int,
+    cw: wp.array(dtype=f64),
+    cm: wp.array(dtype=vec2d),
+    cP: wp.array(dtype=mat22d),
+) -> tuple[f64, vec2d, mat22d]:
+    """The moment-matched cluster of head a and its members (row base + a) in weight order,
+    summed as in reduce_kernel: w = sum w_i, m = sum w_i m_i / w,
+    P = sum w_i (P_i + (m - m_i)(m - m_i)^T) / w."""
+    row = base + a
+    w = f64(0.0)
+    m = vec2d(f64(0.0), f64(0.0))
+    for c in range(a, n):
+        if c == a or is_member(rows, row, c):
+            ii = sorted_cand[base + c]
+            w = w + cw[ii]
+            m = m + cw[ii] * cm[ii]
+    m = m / w
+    P = mat22d(f64(0.0), f64(0.0), f64(0.0), f64(0.0))
+    for c in range(a, n):
+        if c == a or is_member(rows, row, c):
+            ii = sorted_cand[base + c]
+            s = cm[ii] - m
+            P = P + cw[ii] * (cP[ii] + wp.outer(s, s))
+    return w, m, P / w
 
 
 @wp.kernel
@@ -721,25 +800,23 @@ def merge_clusters_kernel(
         sm[k] = cm[ii]
         sP[k] = cP[ii]
         return
-    n = kept[b]
-    row = base + a
-    w = f64(0.0)
-    m = vec2d(f64(0.0), f64(0.0))
-    for c in range(a, n):
-        if c == a or is_member(rows, row, c):
-            ii = sorted_cand[base + c]
-            w = w + cw[ii]
-            m = m + cw[ii] * cm[ii]
-    m = m / w
-    P = mat22d(f64(0.0), f64(0.0), f64(0.0), f64(0.0))
-    for c in range(a, n):
-        if c == a or is_member(rows, row, c):
-            ii = sorted_cand[base + c]
-            s = cm[ii] - m
-            P = P + cw[ii] * (cP[ii] + wp.outer(s, s))
+    w, m, P = cluster_moments(rows, sorted_cand, base, a, kept[b], cw, cm, cP)
     sw[k] = w
     sm[k] = m
-    sP[k] = P / w
+    sP[k] = P
+
+
+@wp.func
+def cap_keep(sw: wp.array(dtype=f64), base: int, nh: int, h: int, max_components: int) -> int:
+    """1 when cluster h is among the J_max heaviest of its UE's nh (stable), else 0."""
+    rank = int(0)
+    if nh > max_components:
+        wc = sw[base + h]
+        for e in range(nh):
+            we = sw[base + e]
+            if we > wc or (we == wc and e < h):
+                rank = rank + 1
+    return wp.where(rank < max_components, 1, 0)
 
 
 @wp.kernel
@@ -762,14 +839,7 @@ def cap_keep_kernel(
     h = k - base
     if h >= nh:
         return
-    rank = int(0)
-    if nh > max_components:
-        wc = sw[k]
-        for e in range(nh):
-            we = sw[base + e]
-            if we > wc or (we == wc and e < h):
-                rank = rank + 1
-    keep[k] = wp.where(rank < max_components, 1, 0)
+    keep[k] = cap_keep(sw, base, nh, h, max_components)
 
 
 @wp.kernel
@@ -811,6 +881,16 @@ def cap_write_kernel(
     oP[dst] = sP[k]
     otype[dst] = ctype[first]
     obid[dst] = cbid[first]
+
+
+@wp.func
+def birth_component(z: vec2d, ue: vec2d, noise: mat22d) -> tuple[vec2d, mat22d]:
+    """birth.MeasurementDrivenBirth's component of detection z = [d, theta] seen from ue:
+    m = ue + d [cos theta, sin theta], P = G Sigma G^T with G = [[c, -d s], [s, d c]]."""
+    c = wp.cos(z[1])
+    s = wp.sin(z[1])
+    G = mat22d(c, -z[0] * s, s, z[0] * c)
+    return vec2d(ue[0] + z[0] * c, ue[1] + z[0] * s), (G @ noise) @ wp.transpose(G)
 
 
 @wp.kernel
@@ -855,12 +935,7 @@ def births_kernel(
     for j in range(n_det):
         if det_gated[first + j] != 0:
             continue
-        z = detections[first + j]
-        c = wp.cos(z[1])
-        s = wp.sin(z[1])
-        m = vec2d(u[0] + z[0] * c, u[1] + z[0] * s)
-        G = mat22d(c, -z[0] * s, s, z[0] * c)
-        P = (G @ noise) @ wp.transpose(G)
+        m, P = birth_component(detections[first + j], u, noise)
         for blk in range(2):
             q = dst + blk * n_birth + k
             ow[q] = birth_weight
