@@ -14,6 +14,7 @@ ran out of capacity writes nothing and is redone (see :meth:`DeviceMixtureBatch.
 """
 
 import math
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -387,7 +388,6 @@ def reduce(
     if parallel:
         kept, n_heads = _empty(B, wp.int32, d), _empty(B, wp.int32, d)
         rows = wp.empty((n, K.MERGE_WORDS), dtype=wp.uint64, device=d)
-        absorbed = wp.empty((B, K.MERGE_WORDS), dtype=wp.uint64, device=d)
         _launch(
             K.prune_rank_kernel, n, [off, st, cand.weights, config.prune_threshold, order, kept], d
         )
@@ -401,7 +401,7 @@ def reduce(
         _launch(
             K.merge_heads_kernel,
             B,
-            [off, st, kept, J_max, rows, absorbed, heads, n_heads, counts],
+            [off, st, kept, J_max, rows, heads, n_heads, counts],
             d,
         )
         _launch(
@@ -556,6 +556,40 @@ class StepCapacity:
 
 def _headroom(n: int) -> int:
     return n + n // 4 + 64
+
+
+class FusedScratch:
+    """The fused step's scratch buffers by name, grown (plus a quarter) to the largest step
+    seen and reused, so that a step allocates only what it returns. One per thread and
+    device (:func:`fused_scratch`): Warp's CPU launches run on the calling thread, so two
+    threads stepping at once must not share buffers."""
+
+    def __init__(self, device: str) -> None:
+        self.device = device
+        self._arrays: dict[str, wp.array] = {}
+
+    def get(self, name: str, n: int, dtype: type, width: int = 0) -> wp.array:
+        """At least n rows (of ``width`` columns when width > 0), contents undefined."""
+        a = self._arrays.get(name)
+        if a is None or a.shape[0] < n:
+            rows = _headroom(n)
+            a = wp.empty((rows, width) if width else rows, dtype=dtype, device=self.device)
+            self._arrays[name] = a
+        return a
+
+
+_scratch = threading.local()
+
+
+def fused_scratch(device: "str | wp.Device") -> FusedScratch:
+    """This thread's scratch for ``device``."""
+    by_device = getattr(_scratch, "by_device", None)
+    if by_device is None:
+        by_device = _scratch.by_device = {}
+    alias = wp.get_device(device).alias
+    if alias not in by_device:
+        by_device[alias] = FusedScratch(alias)
+    return by_device[alias]
 
 
 class DeviceMixtureBatch:
@@ -761,11 +795,20 @@ class DeviceMixtureBatch:
         n_comp, n_det, n_cand = mix.weights.shape[0], z.shape[0], B * cand_slot
         J_max = int(c.max_components)
         n_out = B * J_max + 2 * n_det
-        slot = _empty(B + 1, wp.int32, d)
+        scratch = fused_scratch(d)
+
+        def per(n: int, *named: tuple[str, type]) -> list[wp.array]:
+            return [scratch.get(name, n, dtype) for name, dtype in named]
+
+        slot = scratch.get("slot", B + 1, wp.int32)
         _launch(K.slot_kernel, B + 1, [det_off, J_max, slot], d)
-        padded = Mixtures.allocate(n_out, slot)
+        padded = Mixtures(
+            *per(n_out, ("ow", wp.float64), ("om", wp.vec2d), ("oP", wp.mat22d),
+                 ("otype", wp.int32), ("obid", wp.int64)),
+            slot,
+        )  # fmt: skip
         post_count, birth_count, total = (_empty(B, wp.int32, d) for _ in range(3))
-        gated, next_ids = _empty(n_det, wp.int32, d), _empty(B, wp.int64, d)
+        gated = _empty(n_det, wp.int32, d)
         noise = wp.mat22d(*c.measurement_cov.ravel().tolist())
         inputs = [
             mix.offsets, mix.weights, mix.means, mix.covs, mix.types, mix.birth_ids,
@@ -773,24 +816,23 @@ class DeviceMixtureBatch:
             noise, c.survival_probability, int(c.reflector_jacobian == "exact"),
             c.gate_threshold, c.detection_probability, c.clutter_intensity,
             c.prune_threshold, c.merge_threshold, J_max, c.birth_weight, cand_slot,
-            _empty(n_comp, wp.float64, d), _empty(n_comp, wp.vec2d, d),
-            _empty(n_comp, wp.mat22d, d), _empty(n_comp, wp.float64, d),
-            wp.empty((n_comp, F.GATE_WORDS), dtype=wp.uint64, device=d),
-            _empty(n_comp, wp.int32, d),
-            _empty(n_det, wp.float64, d),
-            _empty(n_cand, wp.float64, d), _empty(n_cand, wp.vec2d, d),
-            _empty(n_cand, wp.mat22d, d), _empty(n_cand, wp.mat22d, d),
-            _empty(n_cand, wp.int32, d), _empty(n_cand, wp.int64, d),
-            _empty(n_cand, wp.int32, d),
-            wp.empty((n_cand, K.MERGE_WORDS), dtype=wp.uint64, device=d),
-            _empty(n_cand, wp.int32, d),
-            _empty(n_cand, wp.float64, d), _empty(n_cand, wp.vec2d, d),
-            _empty(n_cand, wp.mat22d, d), _empty(n_cand, wp.int32, d),
-            wp.empty((B, K.MERGE_WORDS), dtype=wp.uint64, device=d), _empty(B, wp.int32, d),
+            *per(n_comp, ("w_pred", wp.float64), ("h_pred", wp.vec2d), ("S_inv", wp.mat22d),
+                 ("log_norm", wp.float64)),
+            scratch.get("gate_bits", n_comp, wp.uint64, F.GATE_WORDS),
+            scratch.get("gate_count", n_comp, wp.int32),
+            scratch.get("denom", n_det, wp.float64),
+            *per(n_cand, ("cw", wp.float64), ("cm", wp.vec2d), ("cP", wp.mat22d),
+                 ("cP_inv", wp.mat22d), ("ctype", wp.int32), ("cbid", wp.int64),
+                 ("sorted", wp.int32)),
+            scratch.get("rows", n_cand, wp.uint64, K.MERGE_WORDS),
+            *per(n_cand, ("heads", wp.int32), ("sw", wp.float64), ("sm", wp.vec2d),
+                 ("sP", wp.mat22d), ("keep", wp.int32)),
+            scratch.get("n_heads", B, wp.int32),
             status, gated,
             padded.weights, padded.means, padded.covs, padded.types, padded.birth_ids,
-            post_count, birth_count, total, next_ids,
+            post_count, birth_count, total, scratch.get("next_ids", B, wp.int64),
         ]  # fmt: skip
+        next_ids = inputs[-1]
         if B > 0:
             wp.launch_tiled(
                 F.fused_step_kernel, dim=[B], inputs=inputs, block_dim=self.block_dim, device=d

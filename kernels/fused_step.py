@@ -53,7 +53,7 @@ wp.set_module_options({"enable_backward": False})
 
 CAND_SLOT = wp.constant(64 * MERGE_WORDS)  # candidates per UE (the parallel merge's limit)
 GATE_WORDS = wp.constant(2)  # 64-bit gate words per component: UEs of up to 128 detections
-BLOCK_DIM_CUDA = 64
+BLOCK_DIM_CUDA = 32  # lanes per UE on CUDA: 32 > 64 > 128 on the H100 (bench_filter_step)
 
 
 @wp.func_native("WP_TILE_SYNC();")
@@ -109,7 +109,6 @@ def fused_step_kernel(
     sP: wp.array(dtype=mat22d),
     keep: wp.array(dtype=i32),
     # per-UE scratch
-    absorbed: wp.array2d(dtype=wp.uint64),
     n_heads: wp.array(dtype=i32),
     # outputs: [overflow, largest candidate count], per detection, UE b's padded slot, per UE
     status: wp.array(dtype=i32),
@@ -241,7 +240,7 @@ def fused_step_kernel(
             )
     barrier()
     if ok and lane == 0:
-        n_heads[b] = pick_heads(rows, absorbed, b, base, n, (n + 63) // 64, heads)
+        n_heads[b] = pick_heads(rows, base, n, (n + 63) // 64, heads)
     barrier()
 
     # 6. per cluster: moment matching (merge_clusters_kernel), the cap, the write

@@ -672,30 +672,30 @@ def merge_rows_kernel(
     rows[k, w] = merge_row_word(sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold)
 
 
+MergeWords = wp.types.vector(length=MERGE_WORDS, dtype=wp.uint64)  # one merge row, in registers
+
+
 @wp.func
 def pick_heads(
     rows: wp.array2d(dtype=wp.uint64),
-    absorbed: wp.array2d(dtype=wp.uint64),
-    b: int,
     base: int,
     n: int,
     n_words: int,
     heads: wp.array(dtype=i32),
 ) -> int:
-    """The greedy cluster heads of UE b's n sorted candidates (rows from ``base``), on bit
+    """The greedy cluster heads of a UE's n sorted candidates (rows from ``base``), on bit
     sets of n_words words: in weight order, a candidate not absorbed by an earlier head is a
     head; its row less the absorbed set becomes its members (rows overwritten) and joins the
-    absorbed set (absorbed[b] is scratch). Writes heads[base + h]; returns their number."""
-    for w in range(n_words):
-        absorbed[b, w] = wp.uint64(0)
+    absorbed set. Writes heads[base + h]; returns their number."""
+    absorbed = MergeWords()
     h = int(0)
     for a in range(n):
-        if not is_member(absorbed, b, a):
+        if ((absorbed[a // 64] >> wp.uint64(a % 64)) & ONE) == wp.uint64(0):
             heads[base + h] = a
             for w in range(n_words):
                 r = rows[base + a, w]
-                rows[base + a, w] = r & ~absorbed[b, w]
-                absorbed[b, w] = absorbed[b, w] | r
+                rows[base + a, w] = r & ~absorbed[w]
+                absorbed[w] = absorbed[w] | r
             h = h + 1
     return h
 
@@ -707,7 +707,6 @@ def merge_heads_kernel(
     kept: wp.array(dtype=i32),
     max_components: int,
     rows: wp.array2d(dtype=wp.uint64),
-    absorbed: wp.array2d(dtype=wp.uint64),
     heads: wp.array(dtype=i32),
     n_heads: wp.array(dtype=i32),
     out_count: wp.array(dtype=i32),
@@ -726,7 +725,7 @@ def merge_heads_kernel(
     if n > MERGE_LIMIT:
         n_heads[b] = 0
         return
-    h = pick_heads(rows, absorbed, b, cand_off[b], n, MERGE_WORDS, heads)
+    h = pick_heads(rows, cand_off[b], n, MERGE_WORDS, heads)
     n_heads[b] = h
     out_count[b] = wp.min(h, max_components)
 
