@@ -28,6 +28,7 @@ import warp as wp
 from radarmap.kernels.phd_kernels import (
     MERGE_WORDS,
     ONE,
+    MergeWords,
     birth_component,
     cap_keep,
     cluster_moments,
@@ -39,14 +40,12 @@ from radarmap.kernels.phd_kernels import (
     is_member,
     mahalanobis2,
     mat22d,
-    merge_row_word,
+    merge_distance2,
     overflowed,
-    pick_heads,
     posterior_mean,
     predict_component,
     update_terms,
     vec2d,
-    weight_rank,
 )
 
 wp.set_module_options({"enable_backward": False})
@@ -101,13 +100,13 @@ def fused_step_kernel(
     cP_inv: wp.array(dtype=mat22d),
     ctype: wp.array(dtype=i32),
     cbid: wp.array(dtype=i64),
-    sorted_cand: wp.array(dtype=i32),
-    rows: wp.array2d(dtype=wp.uint64),
-    heads: wp.array(dtype=i32),
     sw: wp.array(dtype=f64),
     sm: wp.array(dtype=vec2d),
     sP: wp.array(dtype=mat22d),
     keep: wp.array(dtype=i32),
+    sorted_cand: wp.array(dtype=i32),
+    members: wp.array2d(dtype=wp.uint64),
+    heads: wp.array(dtype=i32),
     # per-UE scratch
     n_heads: wp.array(dtype=i32),
     # outputs: [overflow, largest candidate count], per detection, UE b's padded slot, per UE
@@ -218,29 +217,69 @@ def fused_step_kernel(
                     pos = pos + 1
     barrier()
 
+    # Shared copies of what the reduction reads most (candidate k of UE b is row k; rows past
+    # its candidates hold the next slot or zeros and are never read). They are only read:
+    # Warp copies a shared tile, cooperatively (with a barrier), where a tile is written in a
+    # lane's loop or passed to a @wp.func, and lanes that do so a different number of times
+    # fall out of step. So the loops over them are written out here instead of calling
+    # phd_kernels' weight_rank, merge_row_word and pick_heads (same operation order), and
+    # what a stage writes goes to global scratch, copied to a shared tile after it.
+    s_w = wp.tile_load(cw, shape=CAND_SLOT, offset=base, storage="shared")
+    s_m = wp.tile_load(cm, shape=CAND_SLOT, offset=base, storage="shared")
+    s_P_inv = wp.tile_load(cP_inv, shape=CAND_SLOT, offset=base, storage="shared")
+    s_type = wp.tile_load(ctype, shape=CAND_SLOT, offset=base, storage="shared")
+
     # 4. per candidate: prune, stable rank by weight descending (prune_rank_kernel)
     n = int(0)
     if ok:
         for e in range(n_cand):
-            if cw[base + e] >= prune_threshold:
+            if s_w[e] >= prune_threshold:
                 n = n + 1
         for k in range(lane, n_cand, lanes):
-            if cw[base + k] >= prune_threshold:
-                rank, _n = weight_rank(cw, base, base + n_cand, base + k, prune_threshold)
-                sorted_cand[base + rank] = base + k
+            wk = s_w[k]
+            if wk >= prune_threshold:
+                rank = int(0)
+                for e in range(n_cand):
+                    we = s_w[e]
+                    if we >= prune_threshold and (we > wk or (we == wk and e < k)):
+                        rank = rank + 1
+                sorted_cand[base + rank] = k
     barrier()
+    s_sorted = wp.tile_load(sorted_cand, shape=CAND_SLOT, offset=base, storage="shared")
 
     # 5. merge-gate bit rows per (sorted position, word) (merge_rows_kernel), then the heads
+    # (merge_heads_kernel) by one lane, into the global members rows and heads
+    n_words = (n + 63) // 64  # words past the last candidate stay unread
     if ok:
-        n_words = (n + 63) // 64  # words past the last candidate stay unread
         for t in range(lane, n * n_words, lanes):
             a = t // n_words
-            rows[base + a, t % n_words] = merge_row_word(
-                sorted_cand, base, a, t % n_words, n, cm, cP_inv, ctype, merge_threshold
-            )
+            lo = 64 * (t % n_words)
+            head = s_sorted[a]
+            mj = s_m[head]
+            tj = s_type[head]
+            bits = wp.uint64(0)
+            for c in range(wp.max(lo, a + 1), wp.min(lo + 64, n)):
+                ii = s_sorted[c]
+                if s_type[ii] == tj:
+                    if merge_distance2(s_m[ii] - mj, s_P_inv[ii]) <= merge_threshold:
+                        bits = bits | (ONE << wp.uint64(c - lo))
+            members[base + a, t % n_words] = bits
     barrier()
+    s_rows = wp.tile_load(
+        members, shape=(CAND_SLOT, MERGE_WORDS), offset=(base, 0), storage="shared"
+    )
     if ok and lane == 0:
-        n_heads[b] = pick_heads(rows, base, n, (n + 63) // 64, heads)
+        absorbed = MergeWords()
+        n_h = int(0)
+        for a in range(n):
+            if ((absorbed[a // 64] >> wp.uint64(a % 64)) & ONE) == wp.uint64(0):
+                heads[base + n_h] = a
+                for w in range(n_words):
+                    r = s_rows[a, w]
+                    members[base + a, w] = r & ~absorbed[w]
+                    absorbed[w] = absorbed[w] | r
+                n_h = n_h + 1
+        n_heads[b] = n_h
     barrier()
 
     # 6. per cluster: moment matching (merge_clusters_kernel), the cap, the write
@@ -250,12 +289,14 @@ def fused_step_kernel(
         for hc in range(lane, nh, lanes):
             a = heads[base + hc]
             if nh == n:
-                ii = sorted_cand[base + a]
+                ii = base + sorted_cand[base + a]
                 sw[base + hc] = cw[ii]
                 sm[base + hc] = cm[ii]
                 sP[base + hc] = cP[ii]
             else:
-                wsum, mu, P = cluster_moments(rows, sorted_cand, base, a, n, cw, cm, cP)
+                wsum, mu, P = cluster_moments(
+                    members, base + a, sorted_cand, base, a, n, base, cw, cm, cP
+                )
                 sw[base + hc] = wsum
                 sm[base + hc] = mu
                 sP[base + hc] = P
@@ -271,7 +312,7 @@ def fused_step_kernel(
                 dst = slot
                 for e in range(hc):
                     dst = dst + keep[base + e]
-                first = sorted_cand[base + heads[base + hc]]
+                first = base + sorted_cand[base + heads[base + hc]]
                 ow[dst] = sw[base + hc]
                 om[dst] = sm[base + hc]
                 oP[dst] = sP[base + hc]

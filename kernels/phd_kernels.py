@@ -683,10 +683,10 @@ def pick_heads(
     n_words: int,
     heads: wp.array(dtype=i32),
 ) -> int:
-    """The greedy cluster heads of a UE's n sorted candidates (rows from ``base``), on bit
-    sets of n_words words: in weight order, a candidate not absorbed by an earlier head is a
-    head; its row less the absorbed set becomes its members (rows overwritten) and joins the
-    absorbed set. Writes heads[base + h]; returns their number."""
+    """The greedy cluster heads of a UE's n sorted candidates (merge rows from ``base``), on
+    bit sets of n_words words: in weight order, a candidate not absorbed by an earlier head
+    is a head; its row less the absorbed set becomes its members (rows overwritten) and
+    joins the absorbed set. Writes heads[base + h]; returns their number."""
     absorbed = MergeWords()
     h = int(0)
     for a in range(n):
@@ -733,30 +733,32 @@ def merge_heads_kernel(
 @wp.func
 def cluster_moments(
     rows: wp.array2d(dtype=wp.uint64),
+    row: int,
     sorted_cand: wp.array(dtype=i32),
     base: int,
     a: int,
     n: int,
+    offset: int,
     cw: wp.array(dtype=f64),
     cm: wp.array(dtype=vec2d),
     cP: wp.array(dtype=mat22d),
 ) -> tuple[f64, vec2d, mat22d]:
-    """The moment-matched cluster of head a and its members (row base + a) in weight order,
-    summed as in reduce_kernel: w = sum w_i, m = sum w_i m_i / w,
-    P = sum w_i (P_i + (m - m_i)(m - m_i)^T) / w."""
-    row = base + a
+    """The moment-matched cluster of head a (sorted position; its members: bits of
+    rows[row]) in weight order, summed as in reduce_kernel: w = sum w_i,
+    m = sum w_i m_i / w, P = sum w_i (P_i + (m - m_i)(m - m_i)^T) / w; sorted position c is
+    candidate offset + sorted_cand[base + c] of cw, cm, cP."""
     w = f64(0.0)
     m = vec2d(f64(0.0), f64(0.0))
     for c in range(a, n):
         if c == a or is_member(rows, row, c):
-            ii = sorted_cand[base + c]
+            ii = offset + sorted_cand[base + c]
             w = w + cw[ii]
             m = m + cw[ii] * cm[ii]
     m = m / w
     P = mat22d(f64(0.0), f64(0.0), f64(0.0), f64(0.0))
     for c in range(a, n):
         if c == a or is_member(rows, row, c):
-            ii = sorted_cand[base + c]
+            ii = offset + sorted_cand[base + c]
             s = cm[ii] - m
             P = P + cw[ii] * (cP[ii] + wp.outer(s, s))
     return w, m, P / w
@@ -799,7 +801,7 @@ def merge_clusters_kernel(
         sm[k] = cm[ii]
         sP[k] = cP[ii]
         return
-    w, m, P = cluster_moments(rows, sorted_cand, base, a, kept[b], cw, cm, cP)
+    w, m, P = cluster_moments(rows, base + a, sorted_cand, base, a, kept[b], 0, cw, cm, cP)
     sw[k] = w
     sm[k] = m
     sP[k] = P
