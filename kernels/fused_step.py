@@ -37,7 +37,6 @@ from radarmap.kernels.phd_kernels import (
     i64,
     innovation,
     inverse22,
-    is_member,
     mahalanobis2,
     mat22d,
     merge_distance2,
@@ -158,11 +157,17 @@ def fused_step_kernel(
                 gate_bits[k, w] = bits
             gate_count[k] = n_gated
     barrier()
+    # shared copies of the gate bits and counts (components past J are never read; the tiles
+    # are only read, see below)
+    s_gate = wp.tile_load(
+        gate_bits, shape=(CAND_SLOT, GATE_WORDS), offset=(c0, 0), storage="shared"
+    )
+    s_count = wp.tile_load(gate_count, shape=CAND_SLOT, offset=c0, storage="shared")
 
     n_cand = J
-    if fits:
+    if fits and J <= CAND_SLOT:
         for i in range(J):
-            n_cand = n_cand + gate_count[c0 + i]
+            n_cand = n_cand + s_count[i]
     ok = fits and n_cand <= cand_slot
     if lane == 0:
         wp.atomic_max(status, 1, n_cand)
@@ -177,7 +182,7 @@ def fused_step_kernel(
             g = int(0)
             for i in range(J):
                 k = c0 + i
-                if is_member(gate_bits, k, j):
+                if ((s_gate[i, j // 64] >> wp.uint64(j % 64)) & ONE) != wp.uint64(0):
                     d2 = mahalanobis2(innovation(z, h_pred[k]), S_inv[k])
                     s = s + detection_probability * w_pred[k] * wp.exp(log_norm[k] - f64(0.5) * d2)
                     g = 1
@@ -202,10 +207,10 @@ def fused_step_kernel(
             cbid[pos] = birth_ids[k]
             pos = base + J
             for e in range(i):
-                pos = pos + gate_count[c0 + e]
+                pos = pos + s_count[e]
             P_post_inv = inverse22(P_post)
             for j in range(M):
-                if is_member(gate_bits, k, j):
+                if ((s_gate[i, j // 64] >> wp.uint64(j % 64)) & ONE) != wp.uint64(0):
                     nu = innovation(detections[d0 + j], h)
                     q = wp.exp(ln - f64(0.5) * mahalanobis2(nu, Si))
                     cw[pos] = detection_probability * wi * q / denom[d0 + j]
