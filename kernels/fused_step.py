@@ -16,7 +16,7 @@ multi-launch step and the numpy stepper to rounding) and meet at a barrier betwe
 Only the gated pairs' likelihoods are evaluated (a pair outside the gate adds an exact 0 to
 the denominator) and nothing per pair is stored but one gate bit, so a step reads its inputs,
 writes its outputs and keeps its candidates in per-UE scratch slots of ``CAND_SLOT`` rows.
-A UE with more candidates than a slot holds, or with more than ``GATE_WORDS * 64``
+A UE with more candidates than a slot holds, or with more than ``MAX_DETECTIONS``
 detections, sets ``status[0]`` and writes nothing; the caller then runs the multi-launch
 step (see batch.DeviceMixtureBatch).
 The block's per-UE state changes (UE position, birth ids, step count) are committed by
@@ -51,6 +51,7 @@ wp.set_module_options({"enable_backward": False})
 
 CAND_SLOT = wp.constant(64 * MERGE_WORDS)  # candidates per UE (the parallel merge's limit)
 GATE_WORDS = wp.constant(2)  # 64-bit gate words per component: UEs of up to 128 detections
+MAX_DETECTIONS = wp.constant(64 * 2)  # per UE, = 64 GATE_WORDS
 BLOCK_DIM_CUDA = 32  # lanes per UE on CUDA: 32 > 64 > 128 on the H100 (bench_filter_step)
 
 
@@ -135,7 +136,7 @@ def fused_step_kernel(
         prev = ue_prev[b]
     base = b * cand_slot
     slot = b * max_components + 2 * d0  # phd_kernels.slot_kernel
-    fits = M <= GATE_WORDS * 64
+    fits = M <= MAX_DETECTIONS
 
     # 1. per component: prediction, update terms and gate bits (phd_kernels.pair_kernel)
     if fits:
@@ -189,6 +190,7 @@ def fused_step_kernel(
             denom[d0 + j] = clutter + s
             det_gated[d0 + j] = g
     barrier()
+    s_gated = wp.tile_load(det_gated, shape=MAX_DETECTIONS, offset=d0, storage="shared")
 
     # 3. per component: the missed copy, then the gated pairs' posteriors (missed_kernel,
     # detected_kernel); the terms are recomputed rather than stored
@@ -310,13 +312,14 @@ def fused_step_kernel(
         for hc in range(lane, nh, lanes):
             keep[base + hc] = cap_keep(sw, base, nh, hc, max_components)
     barrier()
+    s_keep = wp.tile_load(keep, shape=CAND_SLOT, offset=base, storage="shared")
     post = wp.min(nh, max_components)
     if ok:  # cap_write_kernel
         for hc in range(lane, nh, lanes):
             if keep[base + hc] != 0:
                 dst = slot
                 for e in range(hc):
-                    dst = dst + keep[base + e]
+                    dst = dst + s_keep[e]
                 first = base + sorted_cand[base + heads[base + hc]]
                 ow[dst] = sw[base + hc]
                 om[dst] = sm[base + hc]
@@ -327,14 +330,14 @@ def fused_step_kernel(
         # 7. per detection: births of the ungated ones after the posterior (births_kernel)
         n_birth = int(0)
         for j in range(M):
-            if det_gated[d0 + j] == 0:
+            if s_gated[j] == 0:
                 n_birth = n_birth + 1
         bid0 = next_birth_id[b]
         for j in range(lane, M, lanes):
-            if det_gated[d0 + j] == 0:
+            if s_gated[j] == 0:
                 rank = int(0)
                 for e in range(j):
-                    if det_gated[d0 + e] == 0:
+                    if s_gated[e] == 0:
                         rank = rank + 1
                 m, P = birth_component(detections[d0 + j], now, noise)
                 for blk in range(2):
