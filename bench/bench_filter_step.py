@@ -102,7 +102,7 @@ def bench_case(B: int, J: int, M: int, devices: list[str], repeats: int, numpy_m
     det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
     flat = np.concatenate(dets)
     for device in devices:
-        ws = kb.WarpBatchStepper(device=device)
+        ws = kb.WarpBatchStepper(device=device, fused=True)
         if B <= 10_000:
             t = median_time(
                 lambda s, ws=ws: ws.step(s, ue, dets),
@@ -149,7 +149,9 @@ def block_dim_sweep(device: str, repeats: int, block_dims=(32, 64, 128)) -> dict
     )
     out = {}
     for block_dim in block_dims:
-        batch0 = kb.DeviceMixtureBatch.from_states(states, device=device, block_dim=block_dim)
+        batch0 = kb.DeviceMixtureBatch.from_states(
+            states, device=device, fused=True, block_dim=block_dim
+        )
         out[block_dim] = median_time(lambda b: b.step(*args), batch0.copy, repeats, device)
     return out
 
@@ -175,9 +177,10 @@ def stage_profile(
 
 
 def host_overhead(device: str, repeats: int) -> float:
-    """Step time of one UE with one component and one detection: launch and sync overhead."""
+    """Step time of one UE with one component and one detection: launch and sync overhead
+    (the fused step)."""
     states, ue, dets = synthetic.dense_batch(1, 1, 1, seed=3)
-    batch0 = kb.DeviceMixtureBatch.from_states(states, device=device)
+    batch0 = kb.DeviceMixtureBatch.from_states(states, device=device, fused=True)
     off = np.array([0, 1], dtype=np.int32)
     z = np.concatenate(dets)
     return median_time(lambda b: b.step(ue, off, z), batch0.copy, repeats, device)
@@ -186,8 +189,9 @@ def host_overhead(device: str, repeats: int) -> float:
 def check_against_numpy(device: str) -> dict:
     """The Warp stepper on ``device`` against the numpy reference, step by step from the same
     state (chained steps amplify rounding): the 10 steps of a 300-UE corridor walk and one
-    dense B = 2000, J = 50, M = 30 step. ``ok``: equal component counts and
-    weights and means within the kernel tests' tolerance (rtol 1e-9, atol 1e-12)."""
+    dense B = 2000, J = 50, M = 30 step, each by the fused and by the multi-launch step.
+    ``ok``: equal component counts, weights and means within the kernel tests' tolerance
+    (rtol 1e-9, atol 1e-12)."""
     config = PhdConfig()
     ok, worst = True, 0.0
 
@@ -208,17 +212,21 @@ def check_against_numpy(device: str) -> dict:
 
     walk = synthetic.corridor_walk(300, 10, seed=3)
     ref = [FilterState() for _ in range(300)]
-    numpy_stepper, warp_stepper = NumpyBatchStepper(config), kb.WarpBatchStepper(config, device)
+    numpy_stepper = NumpyBatchStepper(config)
+    warp_steppers = [kb.WarpBatchStepper(config, device, fused=f) for f in (True, False)]
     for ue, dets in walk:
-        got = copy.deepcopy(ref)
+        gots = [copy.deepcopy(ref) for _ in warp_steppers]
         numpy_stepper.step(ref, ue, dets)
-        warp_stepper.step(got, ue, dets)
-        compare(ref, got)
+        for stepper, got in zip(warp_steppers, gots, strict=True):
+            stepper.step(got, ue, dets)
+            compare(ref, got)
     states, ue, dets = synthetic.dense_batch(2000, 50, 30, seed=4)
-    ref, got = copy.deepcopy(states), copy.deepcopy(states)
+    ref = copy.deepcopy(states)
     numpy_stepper.step(ref, ue, dets)
-    kb.WarpBatchStepper(config, device).step(got, ue, dets)
-    compare(ref, got)
+    for fused in (True, False):
+        got = copy.deepcopy(states)
+        kb.WarpBatchStepper(config, device, fused=fused).step(got, ue, dets)
+        compare(ref, got)
     return {"ok": ok, "max_rel_err_above_1e-6": worst}
 
 

@@ -490,5 +490,8 @@ def test_device_batch_round_trip_and_steps() -> None:
 
 def test_default_device_and_input_checks() -> None:
     assert kb.WarpBatchStepper().device == ("cuda:0" if wp.get_cuda_device_count() else "cpu")
+    states, _, _ = dense_batch(2, 3, 2, seed=15)
+    assert kb.DeviceMixtureBatch.from_states(states, device=DEVICE).fused  # fused on the CPU
+    assert not kb.DeviceMixtureBatch.from_states(states, device=DEVICE, fused=False).fused
     with pytest.raises(ValueError):
         kb.WarpBatchStepper(device=DEVICE).step([FilterState()], np.zeros((2, 2)), [])
