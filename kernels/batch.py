@@ -13,6 +13,7 @@ numbers of pairs and candidates learnt from earlier steps (:class:`StepCapacity`
 ran out of capacity writes nothing and is redone (see :meth:`DeviceMixtureBatch.step`).
 """
 
+import contextlib
 import math
 import threading
 import time
@@ -580,6 +581,11 @@ class FusedScratch:
 
 _scratch = threading.local()
 
+# Warp 1.19's CPU tile kernels bind their shared memory through one process-wide pointer
+# ("ideally this would be thread_local", native/tile.h), so two threads must not run a tiled
+# CPU launch at once: they would share (and crash on) one block's shared memory.
+_cpu_tile_launch = threading.Lock()
+
 
 def fused_scratch(device: "str | wp.Device") -> FusedScratch:
     """This thread's scratch for ``device``."""
@@ -843,9 +849,11 @@ class DeviceMixtureBatch:
         ]  # fmt: skip
         next_ids = inputs[-1]
         if B > 0:
-            wp.launch_tiled(
-                F.fused_step_kernel, dim=[B], inputs=inputs, block_dim=self.block_dim, device=d
-            )
+            is_cpu = wp.get_device(d).is_cpu
+            with _cpu_tile_launch if is_cpu else contextlib.nullcontext():
+                wp.launch_tiled(
+                    F.fused_step_kernel, dim=[B], inputs=inputs, block_dim=self.block_dim, device=d
+                )
         new = Mixtures.allocate(n_out, _offsets(total))
         _launch(
             K.compact_kernel,

@@ -1,6 +1,7 @@
 """The Warp kernels (CPU device) against their numpy twins in radarmap.filter."""
 
 import copy
+import threading
 
 import numpy as np
 import pytest
@@ -486,6 +487,37 @@ def test_device_batch_round_trip_and_steps() -> None:
         same_multiset(r.mixture, t.mixture)
         assert (r.next_birth_id, r.steps) == (t.next_birth_id, t.steps)
     assert out.posterior_count.numpy().shape == (4,)
+
+
+def test_fused_steps_from_two_threads_at_once() -> None:
+    """Two threads stepping their own batches on the CPU device at the same time (the
+    service's --step-threads): equal to numpy, no crash (Warp's CPU tile kernels share one
+    process-wide shared-memory pointer, so batch.py serialises their launches)."""
+    states, ue, dets = dense_batch(40, 30, 20, seed=16)
+    halves = [(states[:20], ue[:20], dets[:20]), (states[20:], ue[20:], dets[20:])]
+    got = [copy.deepcopy(h[0]) for h in halves]
+    errors: list[BaseException] = []
+
+    def work(k: int) -> None:
+        try:
+            stepper = kb.WarpBatchStepper(device=DEVICE)
+            for _ in range(4):
+                stepper.step(got[k], halves[k][1], halves[k][2])
+        except BaseException as e:  # reported below, on the test's thread
+            errors.append(e)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    for k, (st, u, d) in enumerate(halves):
+        ref = copy.deepcopy(st)
+        for _ in range(4):
+            NumpyBatchStepper().step(ref, u, d)
+        for r, g in zip(ref, got[k], strict=True):
+            same_mixture(r.mixture, g.mixture)
 
 
 def test_default_device_and_input_checks() -> None:
