@@ -226,11 +226,12 @@ def fused_step_kernel(
 
     # Shared copies of what the reduction reads most (candidate k of UE b is row k; rows past
     # its candidates hold the next slot or zeros and are never read). They are only read:
-    # Warp copies a shared tile, cooperatively (with a barrier), where a tile is written in a
-    # lane's loop or passed to a @wp.func, and lanes that do so a different number of times
-    # fall out of step. So the loops over them are written out here instead of calling
-    # phd_kernels' weight_rank, merge_row_word and pick_heads (same operation order), and
-    # what a stage writes goes to global scratch, copied to a shared tile after it.
+    # A shared tile written in a lane's loop or passed to a @wp.func put the lanes out of step
+    # (seen on Warp 1.19's CPU fibers; tile_shared_t's copy assignment in native/tile.h has a
+    # barrier, which lanes then reach a different number of times). So the loops over the
+    # tiles are written out here instead of calling phd_kernels' weight_rank, merge_row_word
+    # and pick_heads (same operation order), and what a stage writes goes to global scratch,
+    # copied to a shared tile after it.
     s_w = wp.tile_load(cw, shape=CAND_SLOT, offset=base, storage="shared")
     s_m = wp.tile_load(cm, shape=CAND_SLOT, offset=base, storage="shared")
     s_P_inv = wp.tile_load(cP_inv, shape=CAND_SLOT, offset=base, storage="shared")
