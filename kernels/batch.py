@@ -823,6 +823,7 @@ class DeviceMixtureBatch:
         )  # fmt: skip
         post_count, birth_count, total = (_empty(B, wp.int32, d) for _ in range(3))
         gated = _empty(n_det, wp.int32, d)
+        next_ids = scratch.get("next_ids", B, wp.int64)
         noise = wp.mat22d(*c.measurement_cov.ravel().tolist())
         inputs = [
             mix.offsets, mix.weights, mix.means, mix.covs, mix.types, mix.birth_ids,
@@ -845,9 +846,8 @@ class DeviceMixtureBatch:
             scratch.get("n_heads", B, wp.int32),
             status, gated,
             padded.weights, padded.means, padded.covs, padded.types, padded.birth_ids,
-            post_count, birth_count, total, scratch.get("next_ids", B, wp.int64),
+            post_count, birth_count, total, next_ids,
         ]  # fmt: skip
-        next_ids = inputs[-1]
         if B > 0:
             is_cpu = wp.get_device(d).is_cpu
             with _cpu_tile_launch if is_cpu else contextlib.nullcontext():

@@ -29,7 +29,9 @@ from radarmap.kernels.phd_kernels import (
     MERGE_WORDS,
     ONE,
     MergeWords,
+    advance_ue,
     birth_component,
+    bit_set,
     cap_keep,
     cluster_moments,
     f64,
@@ -50,8 +52,9 @@ from radarmap.kernels.phd_kernels import (
 wp.set_module_options({"enable_backward": False})
 
 CAND_SLOT = wp.constant(64 * MERGE_WORDS)  # candidates per UE (the parallel merge's limit)
-GATE_WORDS = wp.constant(2)  # 64-bit gate words per component: UEs of up to 128 detections
-MAX_DETECTIONS = wp.constant(64 * 2)  # per UE, = 64 GATE_WORDS
+_GATE_WORDS = 2
+GATE_WORDS = wp.constant(_GATE_WORDS)  # 64-bit gate words per component
+MAX_DETECTIONS = wp.constant(64 * _GATE_WORDS)  # per UE: one gate bit per detection
 BLOCK_DIM_CUDA = 32  # lanes per UE on CUDA: 32 > 64 > 128 on the H100 (bench_filter_step)
 
 
@@ -183,7 +186,7 @@ def fused_step_kernel(
             g = int(0)
             for i in range(J):
                 k = c0 + i
-                if ((s_gate[i, j // 64] >> wp.uint64(j % 64)) & ONE) != wp.uint64(0):
+                if bit_set(s_gate[i, j // 64], j):
                     d2 = mahalanobis2(innovation(z, h_pred[k]), S_inv[k])
                     s = s + detection_probability * w_pred[k] * wp.exp(log_norm[k] - f64(0.5) * d2)
                     g = 1
@@ -212,7 +215,7 @@ def fused_step_kernel(
                 pos = pos + s_count[e]
             P_post_inv = inverse22(P_post)
             for j in range(M):
-                if ((s_gate[i, j // 64] >> wp.uint64(j % 64)) & ONE) != wp.uint64(0):
+                if bit_set(s_gate[i, j // 64], j):
                     nu = innovation(detections[d0 + j], h)
                     q = wp.exp(ln - f64(0.5) * mahalanobis2(nu, Si))
                     cw[pos] = detection_probability * wi * q / denom[d0 + j]
@@ -225,8 +228,8 @@ def fused_step_kernel(
     barrier()
 
     # Shared copies of what the reduction reads most (candidate k of UE b is row k; rows past
-    # its candidates hold the next slot or zeros and are never read). They are only read:
-    # A shared tile written in a lane's loop or passed to a @wp.func put the lanes out of step
+    # its candidates hold the next slot or zeros and are never read). They are only read: a
+    # shared tile written in a lane's loop or passed to a @wp.func put the lanes out of step
     # (seen on Warp 1.19's CPU fibers; tile_shared_t's copy assignment in native/tile.h has a
     # barrier, which lanes then reach a different number of times). So the loops over the
     # tiles are written out here instead of calling phd_kernels' weight_rank, merge_row_word
@@ -280,7 +283,7 @@ def fused_step_kernel(
         absorbed = MergeWords()
         n_h = int(0)
         for a in range(n):
-            if ((absorbed[a // 64] >> wp.uint64(a % 64)) & ONE) == wp.uint64(0):
+            if not bit_set(absorbed[a // 64], a):
                 heads[base + n_h] = a
                 for w in range(n_words):
                     r = s_rows[a, w]
@@ -317,7 +320,7 @@ def fused_step_kernel(
     post = wp.min(nh, max_components)
     if ok:  # cap_write_kernel
         for hc in range(lane, nh, lanes):
-            if keep[base + hc] != 0:
+            if s_keep[hc] != 0:
                 dst = slot
                 for e in range(hc):
                     dst = dst + s_keep[e]
@@ -365,11 +368,9 @@ def commit_kernel(
     next_birth_id: wp.array(dtype=i64),
     steps: wp.array(dtype=i64),
 ):
-    """After a fused step that did not overflow: ue_prev = ue, birth ids advanced, steps += 1."""
+    """After a fused step that did not overflow: phd_kernels.advance_ue, birth ids advanced."""
     b = wp.tid()
     if overflowed(status):
         return
-    ue_prev[b] = ue[b]
-    has_prev[b] = 1
+    advance_ue(b, ue, ue_prev, has_prev, steps)
     next_birth_id[b] = next_birth_out[b]
-    steps[b] = steps[b] + wp.int64(1)

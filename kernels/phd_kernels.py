@@ -566,9 +566,15 @@ def merge_distance2(d: vec2d, P_inv: mat22d) -> f64:
 
 
 @wp.func
+def bit_set(word: wp.uint64, c: int) -> bool:
+    """Whether bit c % 64 of a 64-bit word is set (bit c of a bit set, in its word c // 64)."""
+    return ((word >> wp.uint64(c % 64)) & ONE) != wp.uint64(0)
+
+
+@wp.func
 def is_member(rows: wp.array2d(dtype=wp.uint64), row: int, c: int) -> bool:
     """Whether bit c of a merge row is set."""
-    return ((rows[row, c // 64] >> wp.uint64(c % 64)) & ONE) != wp.uint64(0)
+    return bit_set(rows[row, c // 64], c)
 
 
 @wp.func
@@ -690,7 +696,7 @@ def pick_heads(
     absorbed = MergeWords()
     h = int(0)
     for a in range(n):
-        if ((absorbed[a // 64] >> wp.uint64(a % 64)) & ONE) == wp.uint64(0):
+        if not bit_set(absorbed[a // 64], a):
             heads[base + h] = a
             for w in range(n_words):
                 r = rows[base + a, w]
@@ -950,6 +956,20 @@ def births_kernel(
     out_count[b] = post_count[b] + 2 * n_birth
 
 
+@wp.func
+def advance_ue(
+    b: int,
+    ue: wp.array(dtype=vec2d),
+    ue_prev: wp.array(dtype=vec2d),
+    has_prev: wp.array(dtype=i32),
+    steps: wp.array(dtype=i64),
+):
+    """UE b after its step: ue_prev = ue, steps += 1."""
+    ue_prev[b] = ue[b]
+    has_prev[b] = 1
+    steps[b] = steps[b] + wp.int64(1)
+
+
 @wp.kernel
 def advance_ue_kernel(
     ue: wp.array(dtype=vec2d),
@@ -962,9 +982,7 @@ def advance_ue_kernel(
     b = wp.tid()
     if overflowed(status):
         return
-    ue_prev[b] = ue[b]
-    has_prev[b] = 1
-    steps[b] = steps[b] + wp.int64(1)
+    advance_ue(b, ue, ue_prev, has_prev, steps)
 
 
 @wp.kernel
