@@ -49,7 +49,7 @@ from radarmap.kernels.phd_kernels import (
     vec2d,
 )
 
-wp.set_module_options({"enable_backward": False})
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 
 CAND_SLOT = wp.constant(64 * MERGE_WORDS)  # candidates per UE (the parallel merge's limit)
 _GATE_WORDS = 2
@@ -201,7 +201,6 @@ def fused_step_kernel(
         for i in range(lane, J, lanes):
             k = c0 + i
             m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
-            h, _S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
             wi = w_pred[k]
             pos = base + i
             cw[pos] = (f64(1.0) - detection_probability) * wi
@@ -210,6 +209,9 @@ def fused_step_kernel(
             cP_inv[pos] = inverse22(P)
             ctype[pos] = types[k]
             cbid[pos] = birth_ids[k]
+            if s_count[i] == 0:
+                continue
+            h, _S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
             pos = base + J
             for e in range(i):
                 pos = pos + s_count[e]
