@@ -45,6 +45,7 @@ from radarmap.kernels.phd_kernels import (
     overflowed,
     posterior_mean,
     predict_component,
+    sort_by_weight,
     update_terms,
     vec2d,
 )
@@ -242,9 +243,12 @@ def fused_step_kernel(
     s_P_inv = wp.tile_load(cP_inv, shape=CAND_SLOT, offset=base, storage="shared")
     s_type = wp.tile_load(ctype, shape=CAND_SLOT, offset=base, storage="shared")
 
-    # 4. per candidate: prune, stable rank by weight descending (prune_rank_kernel)
+    # 4. per candidate: prune, stable rank by weight descending (prune_rank_kernel); one
+    # lane (the CPU) sorts instead: O(n log n) rather than n ranks of O(n) each
     n = int(0)
-    if ok:
+    if ok and lanes == 1:
+        n = sort_by_weight(cw, base, n_cand, prune_threshold, sorted_cand, heads)
+    elif ok:
         for e in range(n_cand):
             if s_w[e] >= prune_threshold:
                 n = n + 1
