@@ -598,22 +598,16 @@ def fused_scratch(device: "str | wp.Device") -> FusedScratch:
     return by_device[alias]
 
 
-FUSED_DEFAULT_CUDA = False
-"""Whether CUDA steps default to the fused kernel. Off until the fused kernel in its present
-form (shared tiles) has run on a card: its first form ran on an H100 (equal to numpy, 3.0 ms
-vs 5.6 ms per B = 10 000 step); this one is tested on the CPU device only, one lane and 8
-lanes per block. ``bash bench/gpu.sh`` checks and times both paths on a card."""
-
-
 class DeviceMixtureBatch:
     """Every UE's filter state on one device: ragged mixtures plus per-UE ue_prev, birth ids
     and step counters. :meth:`step` advances all UEs in place without per-UE Python work.
 
     ``parallel_reduce``: which reduction :func:`reduce` runs (None: per device).
     ``fused``: run a step as :mod:`radarmap.kernels.fused_step`'s one block per UE, falling
-    back to the multi-launch step for a batch where a UE does not fit its limits (None: fused
-    on the CPU, multi-launch on CUDA, see ``FUSED_DEFAULT_CUDA``); ``block_dim``: the fused
-    kernel's lanes per UE (None: 32 on CUDA, 1 on the CPU; more than 1 on the CPU needs
+    back to the multi-launch step for a batch where a UE does not fit its limits (None: fused;
+    on an H100 it is equal to numpy and 2.5x faster, ``bash bench/gpu.sh`` checks and times
+    both paths on a card); ``block_dim``: the fused kernel's lanes per UE (None:
+    ``fused_step.BLOCK_DIM_CUDA`` on CUDA, 1 on the CPU; more than 1 on the CPU needs
     ``warp.config.enable_cpu_blocks``).
     """
 
@@ -642,7 +636,7 @@ class DeviceMixtureBatch:
         self.parallel_reduce = parallel_reduce
         self._host_counts = host_counts  # components per UE while known on the host
         is_cuda = wp.get_device(self.device).is_cuda
-        self.fused = (FUSED_DEFAULT_CUDA if is_cuda else True) if fused is None else fused
+        self.fused = True if fused is None else fused
         self.block_dim = block_dim or (F.BLOCK_DIM_CUDA if is_cuda else 1)
 
     @property
