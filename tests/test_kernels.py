@@ -176,6 +176,54 @@ def test_wrap_angle_equals_numpy_bit_for_bit() -> None:
     np.testing.assert_array_equal(out.numpy(), wrap_angle(a))
 
 
+SORT_SLOT = 300
+
+
+@wp.kernel
+def _sort_kernel(
+    cw: wp.array(dtype=wp.float64),
+    n_cand: wp.array(dtype=wp.int32),
+    threshold: wp.float64,
+    order: wp.array(dtype=wp.int32),
+    spare: wp.array(dtype=wp.int32),
+    kept: wp.array(dtype=wp.int32),
+):
+    b = wp.tid()
+    kept[b] = K.sort_by_weight(cw, b * SORT_SLOT, n_cand[b], threshold, order, spare)
+
+
+def test_sort_by_weight_is_numpys_stable_argsort() -> None:
+    """The fused step's one-lane merge sort: the kept candidates (weight >= threshold) in
+    numpy's stable order by weight descending, for slot fills from 0 to full, with ties."""
+    rng = np.random.default_rng(11)
+    n_cand = np.r_[0, 1, 2, 3, 7, 64, 65, 128, 255, SORT_SLOT, rng.integers(0, SORT_SLOT, 30)]
+    weights = rng.choice([1e-6, 0.01, 0.25, 0.5, 0.9], size=(len(n_cand), SORT_SLOT))
+    weights[5:] += rng.choice([0.0, 1e-3], size=(len(n_cand) - 5, SORT_SLOT))  # some distinct
+    threshold = 1e-5
+    order = wp.zeros(weights.size, dtype=wp.int32, device=DEVICE)
+    kept = wp.zeros(len(n_cand), dtype=wp.int32, device=DEVICE)
+    wp.launch(
+        _sort_kernel,
+        dim=len(n_cand),
+        inputs=[
+            wp.array(weights.ravel(), dtype=wp.float64, device=DEVICE),
+            wp.array(n_cand, dtype=wp.int32, device=DEVICE),
+            threshold,
+            order,
+            wp.zeros(weights.size, dtype=wp.int32, device=DEVICE),
+            kept,
+        ],
+        device=DEVICE,
+    )
+    got = order.numpy().reshape(len(n_cand), SORT_SLOT)
+    for b, n in enumerate(n_cand):
+        w = weights[b, :n]
+        idx = np.flatnonzero(w >= threshold)
+        expect = idx[np.argsort(-w[idx], kind="stable")]
+        assert kept.numpy()[b] == len(expect)
+        np.testing.assert_array_equal(got[b, : len(expect)], expect)
+
+
 def test_wrap_angle_at_the_seam() -> None:
     """Detections and components on both sides of azimuth +-pi wrap like numpy's."""
     ue = np.zeros((1, 2))
