@@ -8,7 +8,7 @@ multi-launch step and the numpy stepper to rounding) and meet at a barrier betwe
 1. lanes over components i: prediction, update terms, gate bits g_ij = d2_ij <= T_G;
 2. lanes over detections j: denominator lambda_c + sum_i P_D w_i q_ij (gated i, in order);
 3. lanes over components: the missed copy, then the posterior of each gated pair (row-major);
-4. lanes over candidates: prune and rank by weight (stable, descending);
+4. lanes over candidates: prune and rank by weight (stable, descending; one lane sorts);
 5. lanes over (candidate, 64-bit word): the merge-gate bit rows; one lane picks the heads;
 6. lanes over clusters: moment matching, the cap, the write to UE b's padded output slot;
 7. lanes over detections: births of the ungated detections after the posterior.
@@ -16,6 +16,10 @@ multi-launch step and the numpy stepper to rounding) and meet at a barrier betwe
 Only the gated pairs' likelihoods are evaluated (a pair outside the gate adds an exact 0 to
 the denominator) and nothing per pair is stored but one gate bit, so a step reads its inputs,
 writes its outputs and keeps its candidates in per-UE scratch slots of ``CAND_SLOT`` rows.
+What a stage writes for the next stays in global scratch, read after a barrier (which makes
+it visible to the block's lanes): shared-memory tiles of it (~31 KB per block) limited an
+H100 to 6-7 blocks per SM and made the kernel slower (ncu, bench/RESULTS.md), and on the CPU
+their copies cost ~8 us per UE.
 A UE with more candidates than a slot holds, or with more than ``MAX_DETECTIONS``
 detections, sets ``status[0]`` and writes nothing; the caller then runs the multi-launch
 step (see batch.DeviceMixtureBatch).
@@ -28,7 +32,6 @@ import warp as wp
 from radarmap.kernels.phd_kernels import (
     MERGE_WORDS,
     ONE,
-    MergeWords,
     advance_ue,
     birth_component,
     bit_set,
@@ -41,13 +44,15 @@ from radarmap.kernels.phd_kernels import (
     inverse22,
     mahalanobis2,
     mat22d,
-    merge_distance2,
+    merge_row_word,
     overflowed,
+    pick_heads,
     posterior_mean,
     predict_component,
     sort_by_weight,
     update_terms,
     vec2d,
+    weight_rank,
 )
 
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})
@@ -162,17 +167,11 @@ def fused_step_kernel(
                 gate_bits[k, w] = bits
             gate_count[k] = n_gated
     barrier()
-    # shared copies of the gate bits and counts (components past J are never read; the tiles
-    # are only read, see below)
-    s_gate = wp.tile_load(
-        gate_bits, shape=(CAND_SLOT, GATE_WORDS), offset=(c0, 0), storage="shared"
-    )
-    s_count = wp.tile_load(gate_count, shape=CAND_SLOT, offset=c0, storage="shared")
 
     n_cand = J
-    if fits and J <= CAND_SLOT:
+    if fits:
         for i in range(J):
-            n_cand = n_cand + s_count[i]
+            n_cand = n_cand + gate_count[c0 + i]
     ok = fits and n_cand <= cand_slot
     if lane == 0:
         wp.atomic_max(status, 1, n_cand)
@@ -187,14 +186,13 @@ def fused_step_kernel(
             g = int(0)
             for i in range(J):
                 k = c0 + i
-                if bit_set(s_gate[i, j // 64], j):
+                if bit_set(gate_bits[k, j // 64], j):
                     d2 = mahalanobis2(innovation(z, h_pred[k]), S_inv[k])
                     s = s + detection_probability * w_pred[k] * wp.exp(log_norm[k] - f64(0.5) * d2)
                     g = 1
             denom[d0 + j] = clutter + s
             det_gated[d0 + j] = g
     barrier()
-    s_gated = wp.tile_load(det_gated, shape=MAX_DETECTIONS, offset=d0, storage="shared")
 
     # 3. per component: the missed copy, then the gated pairs' posteriors (missed_kernel,
     # detected_kernel); the terms are recomputed rather than stored
@@ -210,15 +208,15 @@ def fused_step_kernel(
             cP_inv[pos] = inverse22(P)
             ctype[pos] = types[k]
             cbid[pos] = birth_ids[k]
-            if s_count[i] == 0:
+            if gate_count[k] == 0:
                 continue
             h, _S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
             pos = base + J
             for e in range(i):
-                pos = pos + s_count[e]
+                pos = pos + gate_count[c0 + e]
             P_post_inv = inverse22(P_post)
             for j in range(M):
-                if bit_set(s_gate[i, j // 64], j):
+                if bit_set(gate_bits[k, j // 64], j):
                     nu = innovation(detections[d0 + j], h)
                     q = wp.exp(ln - f64(0.5) * mahalanobis2(nu, Si))
                     cw[pos] = detection_probability * wi * q / denom[d0 + j]
@@ -230,73 +228,36 @@ def fused_step_kernel(
                     pos = pos + 1
     barrier()
 
-    # Shared copies of what the reduction reads most (candidate k of UE b is row k; rows past
-    # its candidates hold the next slot or zeros and are never read). They are only read: a
-    # shared tile written in a lane's loop or passed to a @wp.func put the lanes out of step
-    # (seen on Warp 1.19's CPU fibers; tile_shared_t's copy assignment in native/tile.h has a
-    # barrier, which lanes then reach a different number of times). So the loops over the
-    # tiles are written out here instead of calling phd_kernels' weight_rank, merge_row_word
-    # and pick_heads (same operation order), and what a stage writes goes to global scratch,
-    # copied to a shared tile after it.
-    s_w = wp.tile_load(cw, shape=CAND_SLOT, offset=base, storage="shared")
-    s_m = wp.tile_load(cm, shape=CAND_SLOT, offset=base, storage="shared")
-    s_P_inv = wp.tile_load(cP_inv, shape=CAND_SLOT, offset=base, storage="shared")
-    s_type = wp.tile_load(ctype, shape=CAND_SLOT, offset=base, storage="shared")
-
-    # 4. per candidate: prune, stable rank by weight descending (prune_rank_kernel); one
-    # lane (the CPU) sorts instead: O(n log n) rather than n ranks of O(n) each
+    # 4. prune and sort by weight, stable, descending (prune_rank_kernel): sorted_cand holds
+    # candidate rows; one lane (the CPU) merge-sorts, O(n log n), several lanes rank in
+    # parallel, O(n) each
+    end = base + n_cand
     n = int(0)
     if ok and lanes == 1:
-        n = sort_by_weight(cw, base, n_cand, prune_threshold, sorted_cand, heads)
+        n = sort_by_weight(cw, base, end, prune_threshold, sorted_cand, heads)
     elif ok:
-        for e in range(n_cand):
-            if s_w[e] >= prune_threshold:
+        for e in range(base, end):
+            if cw[e] >= prune_threshold:
                 n = n + 1
-        for k in range(lane, n_cand, lanes):
-            wk = s_w[k]
-            if wk >= prune_threshold:
-                rank = int(0)
-                for e in range(n_cand):
-                    we = s_w[e]
-                    if we >= prune_threshold and (we > wk or (we == wk and e < k)):
-                        rank = rank + 1
+        for k in range(base + lane, end, lanes):
+            if cw[k] >= prune_threshold:
+                rank, _n = weight_rank(cw, base, end, k, prune_threshold)
                 sorted_cand[base + rank] = k
     barrier()
-    s_sorted = wp.tile_load(sorted_cand, shape=CAND_SLOT, offset=base, storage="shared")
 
     # 5. merge-gate bit rows per (sorted position, word) (merge_rows_kernel), then the heads
-    # (merge_heads_kernel) by one lane, into the global members rows and heads
+    # (merge_heads_kernel) by one lane
     n_words = (n + 63) // 64  # words past the last candidate stay unread
     if ok:
         for t in range(lane, n * n_words, lanes):
             a = t // n_words
-            lo = 64 * (t % n_words)
-            head = s_sorted[a]
-            mj = s_m[head]
-            tj = s_type[head]
-            bits = wp.uint64(0)
-            for c in range(wp.max(lo, a + 1), wp.min(lo + 64, n)):
-                ii = s_sorted[c]
-                if s_type[ii] == tj:
-                    if merge_distance2(s_m[ii] - mj, s_P_inv[ii]) <= merge_threshold:
-                        bits = bits | (ONE << wp.uint64(c - lo))
-            members[base + a, t % n_words] = bits
+            w = t % n_words
+            members[base + a, w] = merge_row_word(
+                sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold
+            )
     barrier()
-    s_rows = wp.tile_load(
-        members, shape=(CAND_SLOT, MERGE_WORDS), offset=(base, 0), storage="shared"
-    )
     if ok and lane == 0:
-        absorbed = MergeWords()
-        n_h = int(0)
-        for a in range(n):
-            if not bit_set(absorbed[a // 64], a):
-                heads[base + n_h] = a
-                for w in range(n_words):
-                    r = s_rows[a, w]
-                    members[base + a, w] = r & ~absorbed[w]
-                    absorbed[w] = absorbed[w] | r
-                n_h = n_h + 1
-        n_heads[b] = n_h
+        n_heads[b] = pick_heads(members, base, n, n_words, heads)
     barrier()
 
     # 6. per cluster: moment matching (merge_clusters_kernel), the cap, the write
@@ -306,13 +267,13 @@ def fused_step_kernel(
         for hc in range(lane, nh, lanes):
             a = heads[base + hc]
             if nh == n:
-                ii = base + sorted_cand[base + a]
+                ii = sorted_cand[base + a]
                 sw[base + hc] = cw[ii]
                 sm[base + hc] = cm[ii]
                 sP[base + hc] = cP[ii]
             else:
                 wsum, mu, P = cluster_moments(
-                    members, base + a, sorted_cand, base, a, n, base, cw, cm, cP
+                    members, base + a, sorted_cand, base, a, n, 0, cw, cm, cP
                 )
                 sw[base + hc] = wsum
                 sm[base + hc] = mu
@@ -322,15 +283,14 @@ def fused_step_kernel(
         for hc in range(lane, nh, lanes):
             keep[base + hc] = cap_keep(sw, base, nh, hc, max_components)
     barrier()
-    s_keep = wp.tile_load(keep, shape=CAND_SLOT, offset=base, storage="shared")
     post = wp.min(nh, max_components)
     if ok:  # cap_write_kernel
         for hc in range(lane, nh, lanes):
-            if s_keep[hc] != 0:
+            if keep[base + hc] != 0:
                 dst = slot
                 for e in range(hc):
-                    dst = dst + s_keep[e]
-                first = base + sorted_cand[base + heads[base + hc]]
+                    dst = dst + keep[base + e]
+                first = sorted_cand[base + heads[base + hc]]
                 ow[dst] = sw[base + hc]
                 om[dst] = sm[base + hc]
                 oP[dst] = sP[base + hc]
@@ -340,14 +300,14 @@ def fused_step_kernel(
         # 7. per detection: births of the ungated ones after the posterior (births_kernel)
         n_birth = int(0)
         for j in range(M):
-            if s_gated[j] == 0:
+            if det_gated[d0 + j] == 0:
                 n_birth = n_birth + 1
         bid0 = next_birth_id[b]
         for j in range(lane, M, lanes):
-            if s_gated[j] == 0:
+            if det_gated[d0 + j] == 0:
                 rank = int(0)
                 for e in range(j):
-                    if s_gated[e] == 0:
+                    if det_gated[d0 + e] == 0:
                         rank = rank + 1
                 m, P = birth_component(detections[d0 + j], now, noise)
                 for blk in range(2):

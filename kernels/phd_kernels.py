@@ -598,14 +598,15 @@ def weight_rank(
 @wp.func
 def merge_runs(
     cw: wp.array(dtype=f64),
-    base: int,
+    lo0: int,
     src: wp.array(dtype=i32),
     dst: wp.array(dtype=i32),
     n: int,
     width: int,
 ):
-    """One pass of a bottom-up merge sort: the runs of ``width`` in src[base:base + n] (each
-    sorted by weight descending) merged pairwise into dst; ties keep src's order (stable)."""
+    """One pass of a bottom-up merge sort: the runs of ``width`` in src[lo0:lo0 + n] (rows
+    of cw, each run sorted by weight descending) merged pairwise into dst; ties keep src's
+    order (stable)."""
     lo = int(0)
     while lo < n:
         mid = wp.min(lo + width, n)
@@ -615,12 +616,12 @@ def merge_runs(
         for t in range(lo, hi):
             left = a < mid
             if left and c < hi:
-                left = not (cw[base + src[base + c]] > cw[base + src[base + a]])
+                left = not (cw[src[lo0 + c]] > cw[src[lo0 + a]])
             if left:
-                dst[base + t] = src[base + a]
+                dst[lo0 + t] = src[lo0 + a]
                 a = a + 1
             else:
-                dst[base + t] = src[base + c]
+                dst[lo0 + t] = src[lo0 + c]
                 c = c + 1
         lo = hi
 
@@ -628,33 +629,33 @@ def merge_runs(
 @wp.func
 def sort_by_weight(
     cw: wp.array(dtype=f64),
-    base: int,
-    n_cand: int,
+    lo: int,
+    hi: int,
     threshold: f64,
     order: wp.array(dtype=i32),
     spare: wp.array(dtype=i32),
 ) -> int:
-    """The candidates 0..n_cand of weight cw[base + k] >= threshold, stably sorted by weight
-    descending into order[base:base + n] (the order of :func:`weight_rank`); returns n.
+    """The candidates lo..hi of weight cw[k] >= threshold, stably sorted by weight
+    descending into order[lo:lo + n] (the order of :func:`weight_rank`); returns n.
 
     One thread, O(n log n): a merge sort that alternates between order and spare."""
     n = int(0)
-    for k in range(n_cand):
-        if cw[base + k] >= threshold:
-            order[base + n] = k
+    for k in range(lo, hi):
+        if cw[k] >= threshold:
+            order[lo + n] = k
             n = n + 1
     width = int(1)
     in_order = int(1)
     while width < n:
         if in_order == 1:
-            merge_runs(cw, base, order, spare, n, width)
+            merge_runs(cw, lo, order, spare, n, width)
         else:
-            merge_runs(cw, base, spare, order, n, width)
+            merge_runs(cw, lo, spare, order, n, width)
         in_order = 1 - in_order
         width = 2 * width
     if in_order == 0:
         for t in range(n):
-            order[base + t] = spare[base + t]
+            order[lo + t] = spare[lo + t]
     return n
 
 

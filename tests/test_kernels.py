@@ -189,7 +189,8 @@ def _sort_kernel(
     kept: wp.array(dtype=wp.int32),
 ):
     b = wp.tid()
-    kept[b] = K.sort_by_weight(cw, b * SORT_SLOT, n_cand[b], threshold, order, spare)
+    lo = b * SORT_SLOT
+    kept[b] = K.sort_by_weight(cw, lo, lo + n_cand[b], threshold, order, spare)
 
 
 def test_sort_by_weight_is_numpys_stable_argsort() -> None:
@@ -219,7 +220,7 @@ def test_sort_by_weight_is_numpys_stable_argsort() -> None:
     for b, n in enumerate(n_cand):
         w = weights[b, :n]
         idx = np.flatnonzero(w >= threshold)
-        expect = idx[np.argsort(-w[idx], kind="stable")]
+        expect = b * SORT_SLOT + idx[np.argsort(-w[idx], kind="stable")]
         assert kept.numpy()[b] == len(expect)
         np.testing.assert_array_equal(got[b, : len(expect)], expect)
 
