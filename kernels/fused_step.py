@@ -61,7 +61,7 @@ CAND_SLOT = wp.constant(64 * MERGE_WORDS)  # candidates per UE (the parallel mer
 _GATE_WORDS = 2
 GATE_WORDS = wp.constant(_GATE_WORDS)  # 64-bit gate words per component
 MAX_DETECTIONS = wp.constant(64 * _GATE_WORDS)  # per UE: one gate bit per detection
-BLOCK_DIM_CUDA = 64  # lanes per UE on CUDA: 64 beat 32 and 128 on the H100 (bench_filter_step)
+BLOCK_DIM_CUDA = 32  # lanes per UE on CUDA: best of 32-256 on an H100 without tiles (dc87a5b)
 
 
 @wp.func_native("WP_TILE_SYNC();")
