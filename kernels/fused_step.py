@@ -273,7 +273,7 @@ def fused_step_kernel(
                 sP[base + hc] = cP[ii]
             else:
                 wsum, mu, P = cluster_moments(
-                    members, base + a, sorted_cand, base, a, n, 0, cw, cm, cP
+                    members, base + a, sorted_cand, base, a, n, cw, cm, cP
                 )
                 sw[base + hc] = wsum
                 sm[base + hc] = mu

@@ -808,7 +808,6 @@ def cluster_moments(
     base: int,
     a: int,
     n: int,
-    offset: int,
     cw: wp.array(dtype=f64),
     cm: wp.array(dtype=vec2d),
     cP: wp.array(dtype=mat22d),
@@ -816,19 +815,19 @@ def cluster_moments(
     """The moment-matched cluster of head a (sorted position; its members: bits of
     rows[row]) in weight order, summed as in reduce_kernel: w = sum w_i,
     m = sum w_i m_i / w, P = sum w_i (P_i + (m - m_i)(m - m_i)^T) / w; sorted position c is
-    candidate offset + sorted_cand[base + c] of cw, cm, cP."""
+    candidate row sorted_cand[base + c] of cw, cm, cP."""
     w = f64(0.0)
     m = vec2d(f64(0.0), f64(0.0))
     for c in range(a, n):
         if c == a or is_member(rows, row, c):
-            ii = offset + sorted_cand[base + c]
+            ii = sorted_cand[base + c]
             w = w + cw[ii]
             m = m + cw[ii] * cm[ii]
     m = m / w
     P = mat22d(f64(0.0), f64(0.0), f64(0.0), f64(0.0))
     for c in range(a, n):
         if c == a or is_member(rows, row, c):
-            ii = offset + sorted_cand[base + c]
+            ii = sorted_cand[base + c]
             s = cm[ii] - m
             P = P + cw[ii] * (cP[ii] + wp.outer(s, s))
     return w, m, P / w
@@ -871,7 +870,7 @@ def merge_clusters_kernel(
         sm[k] = cm[ii]
         sP[k] = cP[ii]
         return
-    w, m, P = cluster_moments(rows, base + a, sorted_cand, base, a, kept[b], 0, cw, cm, cP)
+    w, m, P = cluster_moments(rows, base + a, sorted_cand, base, a, kept[b], cw, cm, cP)
     sw[k] = w
     sm[k] = m
     sP[k] = P
