@@ -410,6 +410,70 @@ def inverse_kernel(covs: wp.array(dtype=mat22d), inv_out: wp.array(dtype=mat22d)
     inv_out[k] = inverse22(covs[k])
 
 
+@wp.func
+def merge_runs(
+    cw: wp.array(dtype=f64),
+    lo0: int,
+    src: wp.array(dtype=i32),
+    dst: wp.array(dtype=i32),
+    n: int,
+    width: int,
+):
+    """One pass of a bottom-up merge sort: the runs of ``width`` in src[lo0:lo0 + n] (rows
+    of cw, each run sorted by weight descending) merged pairwise into dst; ties keep src's
+    order (stable)."""
+    lo = int(0)
+    while lo < n:
+        mid = wp.min(lo + width, n)
+        hi = wp.min(lo + 2 * width, n)
+        a = int(lo)
+        c = int(mid)
+        for t in range(lo, hi):
+            left = a < mid
+            if left and c < hi:
+                left = not (cw[src[lo0 + c]] > cw[src[lo0 + a]])
+            if left:
+                dst[lo0 + t] = src[lo0 + a]
+                a = a + 1
+            else:
+                dst[lo0 + t] = src[lo0 + c]
+                c = c + 1
+        lo = hi
+
+
+@wp.func
+def sort_by_weight(
+    cw: wp.array(dtype=f64),
+    lo: int,
+    hi: int,
+    threshold: f64,
+    order: wp.array(dtype=i32),
+    spare: wp.array(dtype=i32),
+) -> int:
+    """The candidates lo..hi of weight cw[k] >= threshold, stably sorted by weight
+    descending into order[lo:lo + n] (the order of :func:`weight_rank`); returns n.
+
+    One thread, O(n log n): a merge sort that alternates between order and spare."""
+    n = int(0)
+    for k in range(lo, hi):
+        if cw[k] >= threshold:
+            order[lo + n] = k
+            n = n + 1
+    width = int(1)
+    in_order = int(1)
+    while width < n:
+        if in_order == 1:
+            merge_runs(cw, lo, order, spare, n, width)
+        else:
+            merge_runs(cw, lo, spare, order, n, width)
+        in_order = 1 - in_order
+        width = 2 * width
+    if in_order == 0:
+        for t in range(n):
+            order[lo + t] = spare[lo + t]
+    return n
+
+
 @wp.kernel
 def reduce_kernel(
     cand_off: wp.array(dtype=i32),
@@ -451,23 +515,9 @@ def reduce_kernel(
     if overflowed(status):
         return
     base = cand_off[b]
-    n = int(0)
-    for k in range(cand_off[b + 1] - base):
-        if cw[base + k] >= prune_threshold:
-            order[base + n] = base + k
-            n = n + 1
+    n = sort_by_weight(cw, base, cand_off[b + 1], prune_threshold, order, label)
     if n <= min_kept:
         return
-    for a in range(1, n):
-        key = order[base + a]
-        wk = cw[key]
-        p = a - 1
-        while p >= 0:
-            if cw[order[base + p]] >= wk:
-                break
-            order[base + p + 1] = order[base + p]
-            p = p - 1
-        order[base + p + 1] = key
 
     for a in range(n):
         label[base + a] = -1
@@ -593,70 +643,6 @@ def weight_rank(
             if we > wk or (we == wk and e < k):
                 rank = rank + 1
     return rank, n
-
-
-@wp.func
-def merge_runs(
-    cw: wp.array(dtype=f64),
-    lo0: int,
-    src: wp.array(dtype=i32),
-    dst: wp.array(dtype=i32),
-    n: int,
-    width: int,
-):
-    """One pass of a bottom-up merge sort: the runs of ``width`` in src[lo0:lo0 + n] (rows
-    of cw, each run sorted by weight descending) merged pairwise into dst; ties keep src's
-    order (stable)."""
-    lo = int(0)
-    while lo < n:
-        mid = wp.min(lo + width, n)
-        hi = wp.min(lo + 2 * width, n)
-        a = int(lo)
-        c = int(mid)
-        for t in range(lo, hi):
-            left = a < mid
-            if left and c < hi:
-                left = not (cw[src[lo0 + c]] > cw[src[lo0 + a]])
-            if left:
-                dst[lo0 + t] = src[lo0 + a]
-                a = a + 1
-            else:
-                dst[lo0 + t] = src[lo0 + c]
-                c = c + 1
-        lo = hi
-
-
-@wp.func
-def sort_by_weight(
-    cw: wp.array(dtype=f64),
-    lo: int,
-    hi: int,
-    threshold: f64,
-    order: wp.array(dtype=i32),
-    spare: wp.array(dtype=i32),
-) -> int:
-    """The candidates lo..hi of weight cw[k] >= threshold, stably sorted by weight
-    descending into order[lo:lo + n] (the order of :func:`weight_rank`); returns n.
-
-    One thread, O(n log n): a merge sort that alternates between order and spare."""
-    n = int(0)
-    for k in range(lo, hi):
-        if cw[k] >= threshold:
-            order[lo + n] = k
-            n = n + 1
-    width = int(1)
-    in_order = int(1)
-    while width < n:
-        if in_order == 1:
-            merge_runs(cw, lo, order, spare, n, width)
-        else:
-            merge_runs(cw, lo, spare, order, n, width)
-        in_order = 1 - in_order
-        width = 2 * width
-    if in_order == 0:
-        for t in range(n):
-            order[lo + t] = spare[lo + t]
-    return n
 
 
 @wp.kernel
