@@ -2,6 +2,8 @@
 
     python bench/bench_filter_step.py --out out/bench              # CPU only (quick sizes)
     PYTHONPATH=/tmp/site:. python bench/bench_filter_step.py --device cuda:0 --out DIR
+    ncu -k regex:fused_step_kernel -c 4 --section Occupancy ... \
+        python bench/bench_filter_step.py --device cuda:0 --kernel-times-only
 
 Synthetic batches (radarmap.kernels.synthetic.dense_batch): J components per UE near
 landmarks, M detections per UE of which ~80 % come from those landmarks. Every timed step
@@ -14,7 +16,7 @@ downloads list[StepResult]); "warp-device" = DeviceMixtureBatch.step with inputs
 the device (the throughput path: the fused one-block-per-UE kernel of
 radarmap.kernels.fused_step); "warp-device-multi" = the same with ``fused=False`` (the
 multi-launch step, one kernel per stage). On CUDA the fused kernel's lanes per UE are also
-swept at B = 10 000.
+swept at B = 10 000, and one such step is split by kernel with Warp's CUDA activity timer.
 """
 
 import argparse
@@ -138,8 +140,8 @@ def card_bandwidth(device: str) -> float:
     return next((bw for key, bw in BANDWIDTH.items() if key in name), H100_BANDWIDTH)
 
 
-def block_dim_sweep(device: str, repeats: int, block_dims=(32, 64, 128)) -> dict[int, float]:
-    """Seconds per fused B = 10 000, J = 50, M = 30 step by lanes per UE."""
+def dense_10k_args(device: str) -> tuple[list[FilterState], tuple[wp.array, ...]]:
+    """The B = 10 000, J = 50, M = 30 batch's states and its step inputs on ``device``."""
     states, ue, dets = synthetic.dense_batch(10_000, 50, 30, seed=10_000 + 7 * 50 + 13 * 30)
     det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
     args = (
@@ -147,12 +149,41 @@ def block_dim_sweep(device: str, repeats: int, block_dims=(32, 64, 128)) -> dict
         wp.array(det_off, dtype=wp.int32, device=device),
         wp.array(np.concatenate(dets), dtype=wp.vec2d, device=device),
     )
+    return states, args
+
+
+def block_dim_sweep(device: str, repeats: int, block_dims=(32, 64, 128)) -> dict[int, float]:
+    """Seconds per fused B = 10 000, J = 50, M = 30 step by lanes per UE."""
+    states, args = dense_10k_args(device)
     out = {}
     for block_dim in block_dims:
         batch0 = kb.DeviceMixtureBatch.from_states(
             states, device=device, fused=True, block_dim=block_dim
         )
         out[block_dim] = median_time(lambda b: b.step(*args), batch0.copy, repeats, device)
+    return out
+
+
+def kernel_times(device: str, block_dims=(32, 64)) -> dict[int, dict[str, float]]:
+    """Device milliseconds by kernel (and copy) of one fused B = 10 000 step after a warm-up,
+    by lanes per UE: Warp's CUDA activity timer, so the kernel alone apart from the host's
+    launch work."""
+    states, args = dense_10k_args(device)
+    out = {}
+    for block_dim in block_dims:
+        batch0 = kb.DeviceMixtureBatch.from_states(
+            states, device=device, fused=True, block_dim=block_dim
+        )
+        batch0.copy().step(*args)
+        batch = batch0.copy()
+        wp.synchronize_device(device)
+        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+        batch.step(*args)
+        wp.synchronize_device(device)
+        per_kernel: dict[str, float] = {}
+        for r in wp.timing_end():
+            per_kernel[r.name] = per_kernel.get(r.name, 0.0) + r.elapsed
+        out[block_dim] = dict(sorted(per_kernel.items(), key=lambda kv: -kv[1]))
     return out
 
 
@@ -242,9 +273,16 @@ def main() -> None:
                         help="largest batch also timed on the Warp CPU device")  # fmt: skip
     parser.add_argument("--skip-cpu", action="store_true",
                         help="no Warp CPU device (slimmed Warp on the GPU machine)")  # fmt: skip
+    parser.add_argument("--kernel-times-only", action="store_true",
+                        help="only split one fused B = 10 000 step by kernel (CUDA devices); "
+                        "short enough to run under ncu")  # fmt: skip
     args = parser.parse_args()
     kb.init_warp()
     extra = [d for d in (args.device or []) if d != "cpu"]
+    if args.kernel_times_only:
+        for d in extra:
+            print(f"{d}: device ms by kernel, one fused B=10000 step:", json.dumps(kernel_times(d)))
+        return
     rows = []
     cases = [(1, 50, 30), (100, 50, 30), (10_000, 50, 30)]
     sweep = [(100, J, 30) for J in (10, 200)] + [(100, 50, M) for M in (10, 100)]
@@ -262,6 +300,7 @@ def main() -> None:
     stages = {d: stage_profile(10_000, 50, 30, d, 3) for d in extra}
     cpu_stages = {} if args.skip_cpu else stage_profile(300, 50, 30, "cpu", 3)
     sweeps = {d: block_dim_sweep(d, 5) for d in extra}
+    kernels_ms = {d: kernel_times(d) for d in extra if wp.get_device(d).is_cuda}
 
     args.out.mkdir(parents=True, exist_ok=True)
     result = {
@@ -273,6 +312,7 @@ def main() -> None:
         "stage_s_B10000": stages,
         "stage_s_cpu_B300": cpu_stages,
         "fused_block_dim_s_B10000": sweeps,
+        "fused_kernel_ms_B10000": kernels_ms,
     }
     (args.out / "bench_filter_step.json").write_text(json.dumps(result, indent=2))
 
@@ -307,6 +347,9 @@ def main() -> None:
                 )
         print(f"{d}: fused B=10000 step by lanes per UE:",
               ", ".join(f"{k}: {t * 1e6:.0f} us" for k, t in sweeps[d].items()))  # fmt: skip
+        for block_dim, per_kernel in kernels_ms.get(d, {}).items():
+            print(f"{d}: device time of one fused B=10000 step, {block_dim} lanes (ms):",
+                  ", ".join(f"{k}: {t:.3f}" for k, t in per_kernel.items()))  # fmt: skip
     for d, per_stage in stages.items():
         total = sum(per_stage.values())
         print(f"\n{d}: stages of one B=10000, J=50, M=30 step (synchronised, {total * 1e3:.2f} ms)")
