@@ -71,59 +71,120 @@ class LandmarkEstimates:
         }
 
 
-def _empty_estimates(step: int, ue_xy: np.ndarray) -> LandmarkEstimates:
-    return LandmarkEstimates(
-        step,
-        np.asarray(ue_xy, dtype=np.float64),
-        np.zeros(0, dtype=np.int64),
-        np.zeros(0, dtype=np.int8),
-        np.zeros((0, 2)),
-        np.zeros((0, 2, 2)),
-        np.zeros(0),
-    )
+@dataclass(frozen=True)
+class LandmarkTable:
+    """The per-step estimates of many UEs in one table: the rows of :class:`LandmarkEstimates`
+    of every UE, concatenated, UE ``b``'s rows being ``bounds[b]:bounds[b + 1]``.
+
+    The service's step worker keeps a step of many devices in this form from the extraction
+    to the online maps, and splits it per device once (one object per device, not one per
+    stage and device)."""
+
+    steps: np.ndarray  # (B,) int64
+    ue_xy: np.ndarray  # (B, 2)
+    owner: np.ndarray  # (L,) the UE of each row, non-decreasing
+    birth_ids: np.ndarray  # (L,) int64
+    types: np.ndarray  # (L,) int8
+    xy: np.ndarray  # (L, 2)
+    covs: np.ndarray  # (L, 2, 2)
+    weights: np.ndarray  # (L,)
+
+    @property
+    def bounds(self) -> np.ndarray:
+        """(B + 1,) row offsets per UE."""
+        return np.searchsorted(self.owner, np.arange(len(self.steps) + 1))
+
+    @classmethod
+    def from_estimates(cls, ests: Sequence[LandmarkEstimates]) -> "LandmarkTable":
+        """The table of per-UE estimates (concatenated in order)."""
+        counts = np.fromiter((len(e.birth_ids) for e in ests), np.int64, len(ests))
+        return cls(
+            steps=np.fromiter((e.step for e in ests), np.int64, len(ests)),
+            ue_xy=np.stack([np.asarray(e.ue_xy, np.float64).reshape(2) for e in ests]).reshape(
+                -1, 2
+            ),
+            owner=np.repeat(np.arange(len(ests)), counts),
+            birth_ids=np.concatenate([e.birth_ids for e in ests] + [np.zeros(0, np.int64)]),
+            types=np.concatenate([e.types for e in ests] + [np.zeros(0, np.int8)]),
+            xy=np.concatenate([e.xy.reshape(-1, 2) for e in ests] + [np.zeros((0, 2))]),
+            covs=np.concatenate([e.covs.reshape(-1, 2, 2) for e in ests] + [np.zeros((0, 2, 2))]),
+            weights=np.concatenate([e.weights for e in ests] + [np.zeros(0)]),
+        )
+
+    def select(self, rows: np.ndarray) -> "LandmarkTable":
+        """The table of ``rows`` (a boolean mask, or indices whose owners do not decrease)."""
+        return LandmarkTable(
+            self.steps,
+            self.ue_xy,
+            self.owner[rows],
+            self.birth_ids[rows],
+            self.types[rows],
+            self.xy[rows],
+            self.covs[rows],
+            self.weights[rows],
+        )
+
+    def split(self) -> list[LandmarkEstimates]:
+        """One :class:`LandmarkEstimates` per UE (copies: a view would pin the whole table)."""
+        bounds = self.bounds
+        return [
+            LandmarkEstimates(
+                step=int(k),
+                ue_xy=self.ue_xy[b].copy(),
+                birth_ids=self.birth_ids[lo:hi].copy(),
+                types=self.types[lo:hi].copy(),
+                xy=self.xy[lo:hi].copy(),
+                covs=self.covs[lo:hi].copy(),
+                weights=self.weights[lo:hi].copy(),
+            )
+            for b, (k, lo, hi) in enumerate(zip(self.steps, bounds[:-1], bounds[1:], strict=True))
+        ]
 
 
 def extract_landmarks(
     step: int, ue_xy: np.ndarray, posterior: GaussianMixture
 ) -> LandmarkEstimates:
     """Group the posterior by (birth id, type): summed weight, heaviest component's moments."""
-    return extract_landmarks_many([step], np.reshape(ue_xy, (1, 2)), [posterior])[0]
+    return extract_landmark_table([step], np.reshape(ue_xy, (1, 2)), [posterior]).split()[0]
 
 
 def extract_landmarks_many(
     steps: Sequence[int], ue_xy: np.ndarray, posteriors: Sequence[GaussianMixture]
 ) -> list[LandmarkEstimates]:
     """:func:`extract_landmarks` of many UEs (``ue_xy`` ``(B, 2)``) in one sort over all."""
+    return extract_landmark_table(steps, ue_xy, posteriors).split()
+
+
+def extract_landmark_table(
+    steps: Sequence[int], ue_xy: np.ndarray, posteriors: Sequence[GaussianMixture]
+) -> LandmarkTable:
+    """:func:`extract_landmarks` of many UEs (``ue_xy`` ``(B, 2)``) as one table, in one sort
+    over all their components."""
     counts = np.fromiter((len(p) for p in posteriors), np.int64, len(posteriors))
     ue_xy = np.asarray(ue_xy, dtype=np.float64).reshape(-1, 2)
-    if counts.sum() == 0:
-        return [_empty_estimates(k, u) for k, u in zip(steps, ue_xy, strict=True)]
+    steps = np.asarray(steps, dtype=np.int64).reshape(-1)
     owner = np.repeat(np.arange(len(posteriors)), counts)
-    weights = np.concatenate([p.weights for p in posteriors])
-    birth_ids = np.concatenate([p.birth_ids for p in posteriors])
-    types = np.concatenate([p.types for p in posteriors])
+    weights = np.concatenate([p.weights for p in posteriors] + [np.zeros(0)])
+    birth_ids = np.concatenate([p.birth_ids for p in posteriors] + [np.zeros(0, np.int64)])
+    types = np.concatenate([p.types for p in posteriors] + [np.zeros(0, np.int8)])
     key = birth_ids * 2 + types
     order = np.lexsort((-weights, key, owner))
     sorted_key, sorted_owner = key[order], owner[order]
     new_group = np.r_[True, (sorted_key[1:] != sorted_key[:-1]) | (np.diff(sorted_owner) != 0)]
-    first = np.flatnonzero(new_group)
+    first = np.flatnonzero(new_group[: len(order)])
     heads = order[first]
-    group_weight = np.add.reduceat(weights[order], first)
-    means = np.concatenate([p.means for p in posteriors])[heads]
-    covs = np.concatenate([p.covs for p in posteriors])[heads]
-    bounds = np.searchsorted(owner[heads], np.arange(len(posteriors) + 1))
-    return [
-        LandmarkEstimates(
-            step=k,
-            ue_xy=ue_xy[b].copy(),
-            birth_ids=birth_ids[heads[lo:hi]],
-            types=types[heads[lo:hi]],
-            xy=means[lo:hi].copy(),  # copies: a view would pin the whole batch's arrays
-            covs=covs[lo:hi].copy(),
-            weights=group_weight[lo:hi].copy(),
-        )
-        for b, (k, lo, hi) in enumerate(zip(steps, bounds[:-1], bounds[1:], strict=True))
-    ]
+    means = np.concatenate([p.means.reshape(-1, 2) for p in posteriors] + [np.zeros((0, 2))])
+    covs = np.concatenate([p.covs.reshape(-1, 2, 2) for p in posteriors] + [np.zeros((0, 2, 2))])
+    return LandmarkTable(
+        steps=steps,
+        ue_xy=ue_xy,
+        owner=owner[heads],
+        birth_ids=birth_ids[heads],
+        types=types[heads].astype(np.int8, copy=False),
+        xy=means[heads],
+        covs=covs[heads],
+        weights=np.add.reduceat(weights[order], first) if len(first) else np.zeros(0),
+    )
 
 
 @dataclass
@@ -359,25 +420,44 @@ class OnlineMap:
     def update_many(
         maps: Sequence["OnlineMap"], ests: Sequence[LandmarkEstimates]
     ) -> list[tuple[np.ndarray, np.ndarray]]:
-        """:meth:`update_rows` of many maps (one step each) in one pass, with the extraction
-        rules of ``maps[0].config`` for all of them (the caller groups maps by config).
+        """:meth:`update_rows` of many maps (one step each) in one pass (:meth:`update_table`).
 
         Per map: the rows of its ``est`` that it shows, and which rows belong to a birth
         present at this step (mass over both types >= the extraction threshold; the only rows
-        :func:`postprocess` reads). The counters of all maps are concatenated and keyed by
-        (map, birth id), updated with array operations over every birth of every map at once,
-        and split back into the maps.
+        :func:`postprocess` reads).
+        """
+        table = LandmarkTable.from_estimates(ests)
+        present, shown = OnlineMap.update_table(maps, table)
+        row_bounds = table.bounds
+        shown_bounds = np.searchsorted(table.owner[shown], np.arange(len(maps) + 1))
+        return [
+            (
+                shown[shown_bounds[i] : shown_bounds[i + 1]] - row_bounds[i],
+                present[row_bounds[i] : row_bounds[i + 1]],
+            )
+            for i in range(len(maps))
+        ]
+
+    @staticmethod
+    def update_table(
+        maps: Sequence["OnlineMap"], table: LandmarkTable
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Add one step to each map (map i: the rows of UE i of ``table``) in one pass, with
+        the extraction rules of ``maps[0].config`` for all of them (the caller groups maps by
+        config). Returns the table's rows of present births (a mask) and the rows the maps
+        show (indices, one per shown landmark, grouped by map).
+
+        The counters of all maps are concatenated and keyed by (map, birth id), updated with
+        array operations over every birth of every map at once, and split back into the maps.
         """
         config = maps[0].config
         n_maps = len(maps)
-        row_counts = np.fromiter((len(e.birth_ids) for e in ests), np.int64, n_maps)
         live_counts = np.fromiter((len(m._births) for m in maps), np.int64, n_maps)
-        row_owner = np.repeat(np.arange(n_maps), row_counts)
-        birth_ids = np.concatenate([e.birth_ids for e in ests] + [np.zeros(0, np.int64)])
+        row_owner, birth_ids = table.owner, table.birth_ids
         live = np.concatenate([m._births for m in maps] + [np.zeros(0, np.int64)])
         span = int(max(birth_ids.max(initial=0), live.max(initial=0))) + 1
         if span * n_maps * len(LandmarkType) >= 2**62:
-            raise ValueError("update_many: birth ids too large for one key space")
+            raise ValueError("update_table: birth ids too large for one key space")
         # (map, birth id) as one sortable key; live keys are sorted (maps in order, ids sorted)
         row_key = row_owner * span + birth_ids
         live_key = np.repeat(np.arange(n_maps), live_counts) * span + live
@@ -396,17 +476,14 @@ class OnlineMap:
             low[known] = np.concatenate([m._low for m in maps])[src]
             high[known] = np.concatenate([m._high for m in maps])[src]
 
-        weights = np.concatenate([e.weights for e in ests] + [np.zeros(0)])
-        types = np.concatenate([e.types for e in ests] + [np.zeros(0, np.int8)]).astype(np.intp)
-        xy = np.concatenate([e.xy.reshape(-1, 2) for e in ests] + [np.zeros((0, 2))])
-        ue_xy = np.stack([np.asarray(e.ue_xy, dtype=np.float64).reshape(2) for e in ests])
+        weights, types, xy = table.weights, table.types.astype(np.intp), table.xy
         mass = np.bincount(inverse, weights=weights, minlength=len(births))
         present = mass >= config.extraction_threshold
         samples[present] += 1
         row_present = present[inverse]
         np.add.at(type_weight, (inverse[row_present], types[row_present]), weights[row_present])
         seen_at = first[present]
-        sight = xy[seen_at] - ue_xy[row_owner[seen_at]]
+        sight = xy[seen_at] - table.ue_xy[row_owner[seen_at]]
         bearing = np.arctan2(sight[:, 1], sight[:, 0])
         ref = np.where(np.isnan(reference[present]), bearing, reference[present])
         relative = wrap_angle(bearing - ref)
@@ -422,23 +499,17 @@ class OnlineMap:
         if len(keys):
             pos = np.minimum(np.searchsorted(keys[order], wanted), len(keys) - 1)
             shown &= keys[order][pos] == wanted
-            rows = order[pos[shown]]
+            rows = order[pos[shown]]  # births are sorted by map: rows are grouped by map
         else:
             rows = np.zeros(0, dtype=np.intp)
-        row_bounds = np.r_[0, np.cumsum(row_counts)]
-        # rows follow the births, which are sorted by map: their owners are non-decreasing
-        shown_bounds = np.searchsorted(row_owner[rows], np.arange(n_maps + 1))
         birth_bounds = np.searchsorted(births // span, np.arange(n_maps + 1))
-        out = []
         for i, m in enumerate(maps):
             lo, hi = birth_bounds[i], birth_bounds[i + 1]
             m._births = births[lo:hi] - i * span
             m._samples, m._type_weight = samples[lo:hi].copy(), type_weight[lo:hi].copy()
             m._reference, m._low = reference[lo:hi].copy(), low[lo:hi].copy()
             m._high = high[lo:hi].copy()
-            shown_rows = rows[shown_bounds[i] : shown_bounds[i + 1]] - row_bounds[i]
-            out.append((shown_rows, row_present[row_bounds[i] : row_bounds[i + 1]]))
-        return out
+        return row_present, rows
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The counters as plain arrays (for snapshots), keyed by :attr:`_FIELDS`."""

@@ -31,7 +31,7 @@ import numpy as np
 from radarmap.filter import FilterState, NumpyBatchStepper, PhdConfig
 from radarmap.filter.config import preset_config
 from radarmap.landmark import LandmarkType
-from radarmap.mapping import LandmarkEstimates, OnlineMap, extract_landmarks_many, postprocess
+from radarmap.mapping import LandmarkEstimates, OnlineMap, extract_landmark_table, postprocess
 from radarmap.service.config import ServiceConfig
 from radarmap.service.validation import ValidBatch, config_key, phd_config_to_proto
 from radarmap_client.v1 import types_pb2
@@ -131,29 +131,23 @@ class Device:
 
     # -- worker thread -------------------------------------------------------------------
     def record(
-        self,
-        est: LandmarkEstimates,
-        shown: np.ndarray,
-        present: np.ndarray,
-        batch: ValidBatch,
-        now_ns: int,
+        self, kept: LandmarkEstimates, shown: LandmarkEstimates, batch: ValidBatch, now_ns: int
     ) -> None:
-        """Fold one step's landmarks into the snapshot (``shown``: the rows the online map
-        shows) and the history (``present``: the rows of births present at this step, the only
-        ones the post-processing reads; about half of all rows under clutter)."""
+        """Fold one step's landmarks into the history (``kept``: the rows of births present at
+        this step, the only ones the post-processing reads; about half of all rows under
+        clutter) and the snapshot (``shown``: the rows the online map shows)."""
         snap = MapSnapshot(
             steps=self.filter.steps,
             last_seq=batch.seq,
             last_batch_ns=batch.timestamp_ns,
             updated_ns=now_ns,
-            ue_xy=est.ue_xy,
-            types=est.types[shown].astype(np.int8),
-            xy=est.xy[shown].reshape(-1, 2),
-            covs=est.covs[shown].reshape(-1, 2, 2),
-            weights=est.weights[shown],
-            birth_ids=est.birth_ids[shown],
+            ue_xy=shown.ue_xy,
+            types=shown.types,
+            xy=shown.xy,
+            covs=shown.covs,
+            weights=shown.weights,
+            birth_ids=shown.birth_ids,
         )
-        kept = est if present.all() else est.select(present)
         with self.lock:
             self.history.append(kept)
             self.snapshot = snap
@@ -217,16 +211,20 @@ def record_steps(
     items: list[tuple[Device, ValidBatch]], results: list, now_ns: int
 ) -> list[tuple[Device, MapSnapshot]]:
     """Fold one stepper call's results (one per device, same config) into the devices'
-    histories, online maps and snapshots; landmarks of all devices are extracted at once."""
-    ests = extract_landmarks_many(
+    histories, online maps and snapshots: the landmarks of all devices are extracted, their
+    online maps updated and the rows to keep and to show selected as one table, which is
+    split per device once."""
+    table = extract_landmark_table(
         [r.step for r in results],
         np.stack([r.ue_xy for r in results]),
         [r.posterior for r in results],
     )
-    shown = OnlineMap.update_many([d.online for d, _ in items], ests)
+    present, shown = OnlineMap.update_table([d.online for d, _ in items], table)
+    kept = table.select(present).split()
+    views = table.select(shown).split()
     updated = []
-    for (device, batch), est, (rows, present) in zip(items, ests, shown, strict=True):
-        device.record(est, rows, present, batch, now_ns)
+    for (device, batch), k, v in zip(items, kept, views, strict=True):
+        device.record(k, v, batch, now_ns)
         updated.append((device, device.snapshot))
     return updated
 
