@@ -4,7 +4,13 @@ import numpy as np
 
 from radarmap.filter import GaussianMixture, PhdConfig
 from radarmap.landmark import LandmarkType
-from radarmap.mapping import OnlineMap, extract_landmarks, extract_landmarks_many, postprocess
+from radarmap.mapping import (
+    LandmarkTable,
+    OnlineMap,
+    extract_landmarks,
+    extract_landmarks_many,
+    postprocess,
+)
 
 S, R = int(LandmarkType.SCATTERER), int(LandmarkType.REFLECTOR)
 
@@ -140,6 +146,37 @@ def test_many_maps_at_once_equal_each_map_alone() -> None:
             for name in a:
                 np.testing.assert_array_equal(a[name], b[name])
     assert sum(len(s[0]) for s in shown) > 0
+
+
+def test_landmark_table_selects_and_splits_like_each_ue_alone() -> None:
+    """A table of several UEs (one empty) splits back into their estimates, and a selection
+    (a mask, or rows grouped by UE in any order within a UE) splits into each UE's own."""
+    rng = np.random.default_rng(8)
+    mixtures = [
+        _mixture([(int(rng.integers(0, 5)), int(rng.integers(0, 2)), rng.uniform(), 0.0, 1.0)
+                  for _ in range(n)])
+        for n in (4, 0, 7, 1)
+    ]  # fmt: skip
+    ests = [extract_landmarks(9, rng.normal(size=2), m) for m in mixtures]
+    table = LandmarkTable.from_estimates(ests)
+    bounds = table.bounds
+    masks = [rng.uniform(size=len(e.weights)) < 0.5 for e in ests]
+    local = [np.arange(len(e.weights))[::-1] for e in ests]  # reversed within each UE
+    selections = [
+        (None, ests),
+        (np.concatenate(masks), [e.select(m) for e, m in zip(ests, masks, strict=True)]),
+        (
+            np.concatenate([lo + r for lo, r in zip(bounds, local, strict=False)]),
+            [e.select(r) for e, r in zip(ests, local, strict=True)],
+        ),
+    ]
+    for rows, want in selections:
+        parts = (table if rows is None else table.select(rows)).split()
+        for est, part, expected in zip(ests, parts, want, strict=True):
+            assert part.step == 9
+            np.testing.assert_array_equal(part.ue_xy, est.ue_xy)
+            for name in ("birth_ids", "types", "xy", "covs", "weights"):
+                np.testing.assert_array_equal(getattr(part, name), getattr(expected, name))
 
 
 def test_a_history_of_present_births_only_post_processes_to_the_same_map() -> None:
