@@ -581,9 +581,10 @@ class FusedScratch:
 
 _scratch = threading.local()
 
-# Warp 1.19's CPU tile kernels bind their shared memory through one process-wide pointer
-# ("ideally this would be thread_local", native/tile.h), so two threads must not run a tiled
-# CPU launch at once: they would share (and crash on) one block's shared memory.
+# Warp 1.19's CPU tiled launches bind each block's shared-memory storage through one
+# process-wide pointer ("ideally this would be thread_local", native/tile.h), so two threads
+# must not run a tiled CPU launch at once: they would share (and crash on) one block's
+# storage. The generated code binds it even for a kernel that allocates no tiles.
 _cpu_tile_launch = threading.Lock()
 
 
@@ -604,9 +605,9 @@ class DeviceMixtureBatch:
 
     ``parallel_reduce``: which reduction :func:`reduce` runs (None: per device).
     ``fused``: run a step as :mod:`radarmap.kernels.fused_step`'s one block per UE, falling
-    back to the multi-launch step for a batch where a UE does not fit its limits (None: fused;
-    on an H100 it is equal to numpy and 2.5x faster, ``bash bench/gpu.sh`` checks and times
-    both paths on a card); ``block_dim``: the fused kernel's lanes per UE (None:
+    back to the multi-launch step for a batch where a UE does not fit its limits (the default
+    on every device; on an H100 it is equal to numpy and 2.5x faster, ``bash bench/gpu.sh``
+    checks and times both paths on a card); ``block_dim``: the fused kernel's lanes per UE (None:
     ``fused_step.BLOCK_DIM_CUDA`` on CUDA, 1 on the CPU; more than 1 on the CPU needs
     ``warp.config.enable_cpu_blocks``).
     """
@@ -622,7 +623,7 @@ class DeviceMixtureBatch:
         capacity: StepCapacity | None = None,
         parallel_reduce: bool | None = None,
         host_counts: np.ndarray | None = None,
-        fused: bool | None = None,
+        fused: bool = True,
         block_dim: int | None = None,
     ) -> None:
         self.mixtures = mixtures
@@ -636,7 +637,7 @@ class DeviceMixtureBatch:
         self.parallel_reduce = parallel_reduce
         self._host_counts = host_counts  # components per UE while known on the host
         is_cuda = wp.get_device(self.device).is_cuda
-        self.fused = True if fused is None else fused
+        self.fused = fused
         self.block_dim = block_dim or (F.BLOCK_DIM_CUDA if is_cuda else 1)
 
     @property
@@ -651,7 +652,7 @@ class DeviceMixtureBatch:
         device: str | None = None,
         capacity: StepCapacity | None = None,
         parallel_reduce: bool | None = None,
-        fused: bool | None = None,
+        fused: bool = True,
         block_dim: int | None = None,
     ) -> "DeviceMixtureBatch":
         """Upload host filter states (the states are not modified)."""
@@ -932,7 +933,7 @@ class WarpBatchStepper:
         config: PhdConfig | None = None,
         device: str | None = None,
         parallel_reduce: bool | None = None,
-        fused: bool | None = None,
+        fused: bool = True,
         block_dim: int | None = None,
     ) -> None:
         self.config = config or PhdConfig()
