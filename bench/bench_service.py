@@ -232,7 +232,7 @@ def bench_zenoh(args) -> dict:
         for _ in procs:
             assert queue.get(timeout=300)["ready"]
         cpu0, tc0, w0 = time.process_time(), thread_cpu(), time.monotonic()
-        step0 = core.stats.step_seconds
+        step0, record0 = core.stats.step_seconds, core.stats.record_seconds
         parts = [queue.get(timeout=args.duration + 300) for _ in procs]
         load = {
             "published": sum(p["published"] for p in parts),
@@ -273,6 +273,7 @@ def bench_zenoh(args) -> dict:
             "service_cpu_percent": round(100 * cpu / wall, 1),
             "service_threads_cpu_percent": cpu_delta(tc0, tc1, wall),
             "step_worker_busy_percent": round(100 * (s.step_seconds - step0) / wall, 1),
+            "record_worker_busy_percent": round(100 * (s.record_seconds - record0) / wall, 1),
         }
 
 

@@ -10,7 +10,15 @@ are ready, the loop lingers ``batch_linger_ms`` before a step so that more of th
 step has a fixed cost (~1 ms on the CPU machine) that only large steps amortise, so a loop that
 stepped every device as soon as it arrived would spend its time on that cost under load.
 
-Map state written by the worker (history, online landmarks, snapshot) is guarded by a
+The worker's part is two stages on two threads, pipelined one step deep: the *step* thread
+runs the filter (the Warp kernels release the GIL while they run), the *record* thread folds a
+stepped batch into the devices' maps (landmark extraction, online maps, snapshots, map
+publication). While step k is recorded, step k + 1 is filtered; a device stepped in both keeps
+its order, since the record thread takes the steps one at a time, in order. A batch's future
+resolves once it is recorded. :meth:`MappingCore.quiesced` runs a function when neither stage
+has work in flight (the durable snapshots need filter state and history of the same step).
+
+Map state written by the record thread (history, online landmarks, snapshot) is guarded by a
 per-device lock that readers (GetMap, Zenoh queries) take briefly.
 """
 
@@ -340,7 +348,8 @@ class Stats:
         self.zenoh_dropped: dict[str, int] = {}
         self.stepper_calls = 0
         self.maps_published = 0
-        self.step_seconds = 0.0  # worker time in _apply (steps, records, hand-off of maps)
+        self.step_seconds = 0.0  # step thread time in filter steps
+        self.record_seconds = 0.0  # record thread time (landmarks, maps, hand-off of maps)
         # map updated - batch timestamp, per applied batch that has a timestamp
         self.latency = LatencyHistogram()
 
@@ -368,6 +377,9 @@ class MappingCore:
         self._task: asyncio.Task | None = None
         self._closing = False
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="radarmap-step")
+        self._record_executor = ThreadPoolExecutor(1, thread_name_prefix="radarmap-record")
+        self._gate: asyncio.Lock | None = None  # held while the step loop dispatches a step
+        self._recording: asyncio.Task | None = None  # the step being recorded, if any
         # chunks 1.. of a step; chunk 0 runs on the step worker itself
         self._chunk_pool = ThreadPoolExecutor(
             max(1, config.step_threads - 1), thread_name_prefix="radarmap-chunk"
@@ -382,6 +394,7 @@ class MappingCore:
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> None:
         self._wake = asyncio.Event()
+        self._gate = asyncio.Lock()
         self._task = asyncio.get_running_loop().create_task(self._run(), name="step-loop")
 
     async def drain_and_stop(self) -> None:
@@ -393,6 +406,7 @@ class MappingCore:
         if self._task is not None:
             await self._task
         self._executor.shutdown(wait=True)
+        self._record_executor.shutdown(wait=True)
         self._chunk_pool.shutdown(wait=True)
 
     @property
@@ -573,10 +587,11 @@ class MappingCore:
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
         linger = self.config.batch_linger_ms / 1000.0
-        assert self._wake is not None
+        assert self._wake is not None and self._gate is not None
         while True:
             if not self._ready:
                 if self._closing:
+                    await self._finish_recording()
                     return
                 self._wake.clear()
                 await self._wake.wait()
@@ -587,24 +602,53 @@ class MappingCore:
                 and len(self._ready) < self.config.batch_min_devices
             ):
                 await asyncio.sleep(linger)
-            work = self._take()
-            if not work:
-                continue
-            try:
-                published = await loop.run_in_executor(self._executor, self._apply, work)
-            except Exception:  # a stepper bug must not kill the service
-                log.exception("filter step failed", extra={"devices": len(work)})
-                for _, _, fut in work:
-                    if fut is not None and not fut.done():
-                        fut.set_exception(RuntimeError("filter step failed"))
-                continue
-            for device, _, fut in work:
-                if fut is not None and not fut.done():
-                    fut.set_result(True)
-                for event in device.watchers:
-                    event.set()
-            if published:
-                self.stats.maps_published += published
+            async with self._gate:
+                work = self._take()
+                if not work:
+                    continue
+                stepped, errors = await loop.run_in_executor(self._executor, self._step, work)
+                for items, exc in errors:  # a stepper bug must not kill the service
+                    log.error(
+                        "filter step failed", exc_info=exc, extra={"devices": len(items)}
+                    )
+                failed = {id(device) for items, _ in errors for device, _ in items}
+                _fail([w for w in work if id(w[0]) in failed], RuntimeError("filter step failed"))
+                work = [w for w in work if id(w[0]) not in failed]
+                await self._finish_recording()  # one step in the record stage at a time
+                record = loop.run_in_executor(self._record_executor, self._record, stepped)
+                self._recording = loop.create_task(self._resolve(work, record))
+
+    async def _finish_recording(self) -> None:
+        if self._recording is not None:
+            await self._recording
+            self._recording = None
+
+    async def _resolve(self, work: list, record: asyncio.Future) -> None:
+        """Loop thread: once a step is recorded, resolve its batches' futures and wake the
+        watchers of its devices."""
+        try:
+            published = await record
+        except Exception:
+            log.exception("recording a filter step failed", extra={"devices": len(work)})
+            _fail(work, RuntimeError("recording a filter step failed"))
+            return
+        for device, _, fut in work:
+            if fut is not None and not fut.done():
+                fut.set_result(True)
+            for event in device.watchers:
+                event.set()
+        if published:
+            self.stats.maps_published += published
+
+    async def quiesced(self, fn: Callable[[], object]) -> object:
+        """Loop thread: run ``fn`` on the record thread while no step is filtered or recorded
+        (so every device's filter state and history are of the same step)."""
+        loop = asyncio.get_running_loop()
+        if self._gate is None:  # the step loop has not started
+            return await loop.run_in_executor(self._record_executor, fn)
+        async with self._gate:
+            await self._finish_recording()
+            return await loop.run_in_executor(self._record_executor, fn)
 
     def _take(self) -> list[tuple[Device, ValidBatch, asyncio.Future | None]]:
         """One batch (the oldest, i.e. lowest seq) from each ready device."""
@@ -642,7 +686,17 @@ class MappingCore:
         return stepper
 
     def _apply(self, work: list[tuple[Device, ValidBatch, asyncio.Future | None]]) -> int:
-        """Step worker: step each config group (in parallel chunks); record; publish maps.
+        """Both worker stages of one step on the calling thread (benchmarks, tests): the
+        number of maps published."""
+        stepped, errors = self._step(work)
+        published = self._record(stepped)
+        if errors:
+            raise errors[0][1]
+        return published
+
+    def _step(self, work: list[tuple[Device, ValidBatch, asyncio.Future | None]]) -> tuple:
+        """Step thread: step each config group (in parallel chunks); the (items, results) of
+        every stepper call that succeeded and the (items, exception) of every one that failed.
 
         A group of at least ``2 * MIN_CHUNK_DEVICES`` devices is split into up to
         ``step_threads`` chunks stepped concurrently (numpy releases the GIL inside its array
@@ -658,47 +712,47 @@ class MappingCore:
             size = -(-len(items) // n)
             chunks += [(items[i * size : (i + 1) * size], i) for i in range(n)]
         futures = [self._chunk_pool.submit(self._step_chunk, *c) for c in chunks[1:]]
-        outcomes = [self._step_chunk(*chunks[0])] if chunks else []
-        errors = []
-        for fut in futures:  # wait for every chunk before returning, even after a failure
+        stepped, errors = [], []
+        for (items, chunk), fut in zip(chunks, [None, *futures], strict=True):
+            # every chunk is waited for, even after a failure: a stepped one is recorded
             try:
-                outcomes.append(fut.result())
+                results = self._step_chunk(items, chunk) if fut is None else fut.result()
+                stepped.append((items, results))
             except Exception as exc:
-                errors.append(exc)
+                errors.append((items, exc))
+        self.stats.stepper_calls += len(stepped)
+        self.stats.step_seconds += time.perf_counter() - t0
+        return stepped, errors
+
+    def _step_chunk(self, items: list[tuple[Device, ValidBatch]], chunk: int) -> list:
+        """One stepper call for ``items`` (one config): its per-device results."""
+        config = items[0][0].config
+        stepper = self._stepper(items[0][0].key, chunk, config)
+        states = [d.filter for d, _ in items]
+        ue = np.stack([b.ue_xy for _, b in items])
+        return stepper.step(states, ue, [b.detections for _, b in items])
+
+    def _record(self, stepped: list[tuple[list[tuple[Device, ValidBatch]], list]]) -> int:
+        """Record thread: fold every device's step into its maps; publish them. The number of
+        maps published."""
+        t0 = time.perf_counter()
         updated: list[tuple[Device, MapSnapshot]] = []
-        for chunk_updated, latencies in outcomes:
+        for items, results in stepped:
+            chunk_updated = record_steps(items, results, time.time_ns())
+            # "map updated": every device's snapshot (GetMap, WatchMap, queries) reflects its
+            # batch; one clock reading per stepper call
+            stamps = np.fromiter((b.timestamp_ns for _, b in items), np.int64, len(items))
+            self.stats.latency.add(time.time_ns() - stamps[stamps > 0])
             updated += chunk_updated
-            self.stats.latency.add(latencies)
-        self.stats.stepper_calls += len(outcomes)
         self.stats.applied += len(updated)
-        if errors:
-            raise errors[0]
         published = 0
         if self.on_maps is not None:
             try:
                 published = int(self.on_maps(updated) or 0)
             except Exception:
                 log.exception("map publication failed")
-        self.stats.step_seconds += time.perf_counter() - t0
+        self.stats.record_seconds += time.perf_counter() - t0
         return published
-
-    def _step_chunk(
-        self, items: list[tuple[Device, ValidBatch]], chunk: int
-    ) -> tuple[list[tuple[Device, MapSnapshot]], np.ndarray]:
-        """One stepper call for ``items`` (one config); record every device's step.
-
-        Returns the updated snapshots and the latencies (batch timestamp -> map updated, ns).
-        """
-        config = items[0][0].config
-        stepper = self._stepper(items[0][0].key, chunk, config)
-        states = [d.filter for d, _ in items]
-        ue = np.stack([b.ue_xy for _, b in items])
-        results = stepper.step(states, ue, [b.detections for _, b in items])
-        updated = record_steps(items, results, time.time_ns())
-        # "map updated": this chunk's step finished and every device's snapshot (GetMap,
-        # WatchMap, queries) reflects its batch; one clock reading after the chunk
-        stamps = np.fromiter((b.timestamp_ns for _, b in items), np.int64, len(items))
-        return updated, time.time_ns() - stamps[stamps > 0]
 
     # -- stats ---------------------------------------------------------------------------
     def stats_proto(self) -> types_pb2.ServiceStats:
@@ -718,3 +772,10 @@ class MappingCore:
         )
         out.zenoh_dropped_by_reason.update(s.zenoh_dropped)
         return out
+
+
+def _fail(work: list, exc: Exception) -> None:
+    """Fail the futures of a step's batches that are still waiting."""
+    for _, _, fut in work:
+        if fut is not None and not fut.done():
+            fut.set_exception(exc)

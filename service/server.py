@@ -237,9 +237,10 @@ class Service:
         """Snapshot the devices that changed since their last snapshot (``every``: all;
         ``limit``: at most that many, those snapshotted longest ago first), then (``compact``)
         compact the log; the number of snapshots written. Call on the loop while the step
-        worker runs: captures run on it, between steps, ``SNAPSHOT_SLICE_DEVICES`` devices at a
-        time, so that a step waits for at most one slice (each device's capture is consistent;
-        devices need not be captured at the same step, their logs are replayed per device)."""
+        worker runs: captures run on its record thread, between steps,
+        ``SNAPSHOT_SLICE_DEVICES`` devices at a time, so that a step waits for at most one slice
+        (each device's capture is consistent; devices need not be captured at the same step,
+        their logs are replayed per device)."""
         core, store = self.core, self.store
         if store is None or core.storage_error is not None:
             return 0
@@ -250,9 +251,7 @@ class Service:
         written = 0
         for lo in range(0, len(changed), SNAPSHOT_SLICE_DEVICES):
             part = changed[lo : lo + SNAPSHOT_SLICE_DEVICES]
-            snaps = await loop.run_in_executor(
-                core._executor, lambda part=part: [(d, capture_device(d)) for d in part]
-            )
+            snaps = await core.quiesced(lambda part=part: [(d, capture_device(d)) for d in part])
             written += await loop.run_in_executor(None, self._write_snapshots, snaps, False)
         if compact:
             await loop.run_in_executor(None, self._write_snapshots, [], True)

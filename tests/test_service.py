@@ -655,3 +655,61 @@ def test_parallel_step_chunks_equal_stepping_each_device_alone(scans):
         oc, oa = dc.online.to_arrays(), da.online.to_arrays()
         for name in oc:
             np.testing.assert_allclose(oc[name], oa[name], rtol=1e-9, atol=1e-12)
+
+
+def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(scans):
+    """The step thread filters step k + 1 while the record thread records step k. Every device
+    ends with the map of stepping its batches in seq order, and a function run through
+    ``quiesced`` always sees each device's filter and recorded snapshot at the same step
+    (a capture on the step thread alone would see the filter one step ahead)."""
+    import asyncio
+
+    from radarmap.filter import NumpyBatchStepper
+    from radarmap.filter.config import preset_config
+    from radarmap.service.core import Device, MappingCore, record_steps
+    from radarmap.service.validation import validate_batch
+
+    config = preset_config("paper")
+    n_devices, n_steps = 6, 20
+    core = MappingCore(ServiceConfig(backend="numpy", batch_linger_ms=0), None, config)
+    # the record stage is slowed so that it lags the step stage: the pipeline is exercised
+    record = core._record
+    core._record = lambda stepped: (time.sleep(0.01), record(stepped))[1]
+    ids = [f"p{i}" for i in range(n_devices)]
+
+    def batches(i: int) -> list:
+        return [
+            validate_batch(make_batch(ids[i], k + 1, s.ue_xy, s.detections))
+            for k, s in enumerate(scans[i : i + n_steps])
+        ]
+
+    async def main() -> list[tuple[int, int]]:
+        core.start()
+        seen: list[tuple[int, int]] = []
+        futures = []
+        for k in range(n_steps):
+            for i in range(n_devices):
+                futures.append(core.accept(batches(i)[k], want_future=True).future)
+            await asyncio.sleep(0.003)
+            seen += await core.quiesced(
+                lambda: [(d.filter.steps, d.snapshot.steps) for d in core.devices.values()]
+            )
+        await asyncio.gather(*futures)
+        await core.drain_and_stop()
+        return seen
+
+    seen = asyncio.run(main())
+    assert core.stats.applied == n_devices * n_steps
+    assert seen and all(f == s for f, s in seen), "a capture saw a step not yet recorded"
+    assert any(0 < f < n_steps for f, _ in seen)  # captured mid-run, not only at the ends
+    stepper = NumpyBatchStepper(config)
+    for i in range(n_devices):
+        alone = Device(ids[i], config, 100, False)
+        for vb in batches(i):
+            (result,) = stepper.step([alone.filter], vb.ue_xy[None], [vb.detections])
+            record_steps([(alone, vb)], [result], 0)
+        device = core.devices[ids[i]]
+        assert device.filter.steps == n_steps
+        np.testing.assert_allclose(device.filter.mixture.means, alone.filter.mixture.means)
+        assert device.snapshot.birth_ids.tolist() == alone.snapshot.birth_ids.tolist()
+        assert [e.step for e in device.history] == [e.step for e in alone.history]
