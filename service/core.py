@@ -608,9 +608,7 @@ class MappingCore:
                     continue
                 stepped, errors = await loop.run_in_executor(self._executor, self._step, work)
                 for items, exc in errors:  # a stepper bug must not kill the service
-                    log.error(
-                        "filter step failed", exc_info=exc, extra={"devices": len(items)}
-                    )
+                    log.error("filter step failed", exc_info=exc, extra={"devices": len(items)})
                 failed = {id(device) for items, _ in errors for device, _ in items}
                 _fail([w for w in work if id(w[0]) in failed], RuntimeError("filter step failed"))
                 work = [w for w in work if id(w[0]) not in failed]
