@@ -615,6 +615,8 @@ class MappingCore:
                 await self._finish_recording()  # one step in the record stage at a time
                 record = loop.run_in_executor(self._record_executor, self._record, stepped)
                 self._recording = loop.create_task(self._resolve(work, record))
+                if not self.config.pipeline_steps:
+                    await self._finish_recording()
 
     async def _finish_recording(self) -> None:
         if self._recording is not None:

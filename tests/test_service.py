@@ -657,11 +657,13 @@ def test_parallel_step_chunks_equal_stepping_each_device_alone(scans):
             np.testing.assert_allclose(oc[name], oa[name], rtol=1e-9, atol=1e-12)
 
 
-def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(scans):
-    """The step thread filters step k + 1 while the record thread records step k. Every device
-    ends with the map of stepping its batches in seq order, and a function run through
-    ``quiesced`` always sees each device's filter and recorded snapshot at the same step
-    (a capture on the step thread alone would see the filter one step ahead)."""
+@pytest.mark.parametrize("pipeline", [True, False])
+def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(scans, pipeline):
+    """The step thread filters step k + 1 while the record thread records step k (with
+    ``pipeline_steps``; without, one step at a time). Every device ends with the map of
+    stepping its batches in seq order, and a function run through ``quiesced`` always sees
+    each device's filter and recorded snapshot at the same step (a capture on the step thread
+    alone would see the filter one step ahead)."""
     import asyncio
 
     from radarmap.filter import NumpyBatchStepper
@@ -671,7 +673,8 @@ def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(scans):
 
     config = preset_config("paper")
     n_devices, n_steps = 6, 20
-    core = MappingCore(ServiceConfig(backend="numpy", batch_linger_ms=0), None, config)
+    service_config = ServiceConfig(backend="numpy", batch_linger_ms=0, pipeline_steps=pipeline)
+    core = MappingCore(service_config, None, config)
     # the record stage is slowed so that it lags the step stage: the pipeline is exercised
     record = core._record
     core._record = lambda stepped: (time.sleep(0.01), record(stepped))[1]
