@@ -206,7 +206,7 @@ def bench_zenoh(args) -> dict:
         batch_linger_ms=args.linger_ms,
         batch_min_devices=args.min_devices,
         step_threads=args.step_threads,
-        pipeline_steps=not args.no_pipeline,
+        pipeline_steps=args.pipeline,
     )
     with ServiceThread(cfg, _factory(args.backend)) as svc:
         core = svc.core
@@ -350,7 +350,7 @@ def bench_grpc(args) -> dict:
         batch_linger_ms=args.linger_ms,
         batch_min_devices=args.min_devices,
         step_threads=args.step_threads,
-        pipeline_steps=not args.no_pipeline,
+        pipeline_steps=args.pipeline,
     )
     with ServiceThread(cfg, _factory(args.backend)) as svc:
         queue = mp.get_context("spawn").Queue()
@@ -410,7 +410,7 @@ def main() -> int:
         default=ServiceConfig.batch_min_devices,
         help="the service's batch_min_devices",
     )
-    p.add_argument("--no-pipeline", action="store_true", help="the service's pipeline_steps off")
+    p.add_argument("--pipeline", action="store_true", help="the service's pipeline_steps on")
     p.add_argument(
         "--step-threads",
         type=int,

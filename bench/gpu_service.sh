@@ -20,21 +20,26 @@ mkdir -p "$OUT"
 # compiles and caches the CUDA kernels, so that no timed run pays for it
 python3 bench/bench_service.py zenoh --backend warp --devices 20 --rate 10 --duration 3 \
   > "$OUT/service_warmup.json" || exit 1
-for N in ${DEVICES:-200 300 400 500 1000}; do
-  G=$(( (N + 499) / 500 ))
-  python3 bench/bench_service.py zenoh --backend warp --devices "$N" --rate 10 --detections 30 \
-    --duration "$DURATION" --generators "$G" --linger-ms "$LINGER_MS" \
-    --min-devices "$MIN_DEVICES" > "$OUT/service_warp_$N.json" || exit 1
+for P in ${PIPELINE:-0}; do  # PIPELINE="0 1": both step loops (pipeline_steps off, on)
+  for N in ${DEVICES:-200 300 400 500 1000}; do
+    G=$(( (N + 499) / 500 ))
+    FLAG=$([ "$P" = 1 ] && echo --pipeline)
+    python3 bench/bench_service.py zenoh --backend warp --devices "$N" --rate 10 --detections 30 \
+      --duration "$DURATION" --generators "$G" --linger-ms "$LINGER_MS" \
+      --min-devices "$MIN_DEVICES" $FLAG > "$OUT/service_warp_p${P}_$N.json" || exit 1
+  done
 done
 python3 - "$OUT" <<'PY'
 import json, pathlib, sys
 out = pathlib.Path(sys.argv[1])
-print("| UEs | published | lost | p50 ms | p99 ms | max ms | devices/step | service CPU % |")
-print("|---:|---:|---:|---:|---:|---:|---:|---:|")
-for f in sorted(out.glob("service_warp_*.json"), key=lambda p: int(p.stem.split("_")[-1])):
+print("| pipelined | UEs | published | lost | p50 ms | p99 ms | max ms | devices/step |"
+      " service CPU % |")
+print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+runs = out.glob("service_warp_p*_*.json")
+for f in sorted(runs, key=lambda p: (p.stem.split("_")[-2], int(p.stem.split("_")[-1]))):
     lines = f.read_text().splitlines()  # Warp's start-up banner may precede the JSON
     r = json.loads("\n".join(lines[len(lines) - lines[::-1].index("{") - 1 :]))
-    print(f"| {r['devices']} | {r['published']} | {r['lost']} | {r['latency_ms_p50']} |"
+    print(f"| {f.stem.split('_')[-2] == 'p1'} | {r['devices']} | {r['published']} | {r['lost']} | {r['latency_ms_p50']} |"
           f" {r['latency_ms_p99']} | {r['latency_ms_max']} | {r['mean_devices_per_step']} |"
           f" {r['service_cpu_percent']} |")
 PY

@@ -52,7 +52,7 @@ class ServiceConfig:
     batch_min_devices: int = 64  # fewer ready devices: linger batch_linger_ms before a step
     max_batch_devices: int = 4096
     step_threads: int = 1  # >1: large steps in parallel chunks (numpy backends)
-    pipeline_steps: bool = True  # filter step k + 1 while step k is recorded (two threads)
+    pipeline_steps: bool = False  # filter step k + 1 while step k is recorded
     shutdown_grace_s: float = 10.0
     log_level: str = "INFO"
     log_json: bool = True
@@ -135,9 +135,10 @@ _HELP = {
     "step_threads": "threads that step the devices of one large step in parallel chunks "
     "(numpy releases the GIL inside its array operations; on the 2-core CPU machine 2 threads "
     "measured slower than 1: the Python parts contend for the GIL)",
-    "pipeline_steps": "filter the next step while the last one is recorded (two worker "
-    "threads; on the 2-core CPU machine it raised the Zenoh capacity and lowered the unary "
-    "gRPC rate, see bench/RESULTS.md); off: one worker thread does both in turn",
+    "pipeline_steps": "filter the next step while the last one is recorded (the step and "
+    "record threads overlap; off: they take turns). On the 2-core CPU machine it delayed "
+    "saturation under Zenoh load on a slow host and cost 15-30 %% of the unary gRPC rate "
+    "(bench/RESULTS.md)",
     "shutdown_grace_s": "on SIGTERM: grace period for in-flight RPCs",
     "log_level": "log level (DEBUG, INFO, WARNING, ...)",
     "log_json": "structured JSON logs on stderr (false: plain text)",

@@ -10,13 +10,14 @@ are ready, the loop lingers ``batch_linger_ms`` before a step so that more of th
 step has a fixed cost (~1 ms on the CPU machine) that only large steps amortise, so a loop that
 stepped every device as soon as it arrived would spend its time on that cost under load.
 
-The worker's part is two stages on two threads, pipelined one step deep: the *step* thread
-runs the filter (the Warp kernels release the GIL while they run), the *record* thread folds a
-stepped batch into the devices' maps (landmark extraction, online maps, snapshots, map
-publication). While step k is recorded, step k + 1 is filtered; a device stepped in both keeps
-its order, since the record thread takes the steps one at a time, in order. A batch's future
-resolves once it is recorded. :meth:`MappingCore.quiesced` runs a function when neither stage
-has work in flight (the durable snapshots need filter state and history of the same step).
+The worker's part is two stages on two threads: the *step* thread runs the filter (the Warp
+kernels release the GIL while they run), the *record* thread folds a stepped batch into the
+devices' maps (landmark extraction, online maps, snapshots, map publication). They take turns,
+or with ``pipeline_steps`` overlap one step deep: while step k is recorded, step k + 1 is
+filtered; a device stepped in both keeps its order, since the record thread takes the steps
+one at a time, in order. A batch's future resolves once it is recorded.
+:meth:`MappingCore.quiesced` runs a function when neither stage has work in flight (the
+durable snapshots need filter state and history of the same step).
 
 Map state written by the record thread (history, online landmarks, snapshot) is guarded by a
 per-device lock that readers (GetMap, Zenoh queries) take briefly.
