@@ -276,6 +276,9 @@ def main() -> None:
     parser.add_argument("--kernel-times-only", action="store_true",
                         help="only split one fused B = 10 000 step by kernel (CUDA devices); "
                         "short enough to run under ncu")  # fmt: skip
+    parser.add_argument("--quick", action="store_true",
+                        help="only B = 10 000 (J = 50, M = 30), the numpy check, the 32/64-lane "
+                        "sweep and the kernel split: what a short GPU call can hold")  # fmt: skip
     args = parser.parse_args()
     kb.init_warp()
     extra = [d for d in (args.device or []) if d != "cpu"]
@@ -286,6 +289,8 @@ def main() -> None:
     rows = []
     cases = [(1, 50, 30), (100, 50, 30), (10_000, 50, 30)]
     sweep = [(100, J, 30) for J in (10, 200)] + [(100, 50, M) for M in (10, 100)]
+    if args.quick:
+        cases, sweep = cases[-1:], []
     for B, J, M in cases + sweep:
         devices = (["cpu"] if B <= args.cpu_max_batch and not args.skip_cpu else []) + extra
         reps = 3 if B >= 10_000 else (max(args.repeats, 200) if B == 1 else args.repeats)
@@ -297,9 +302,10 @@ def main() -> None:
     for d, c in checks.items():
         print(f"check {d} against numpy: {json.dumps(c)}", flush=True)
     overhead = {d: host_overhead(d, 20) for d in warp_devices}
-    stages = {d: stage_profile(10_000, 50, 30, d, 3) for d in extra}
-    cpu_stages = {} if args.skip_cpu else stage_profile(300, 50, 30, "cpu", 3)
-    sweeps = {d: block_dim_sweep(d, 5) for d in extra}
+    stages = {} if args.quick else {d: stage_profile(10_000, 50, 30, d, 3) for d in extra}
+    cpu_stages = {} if args.skip_cpu or args.quick else stage_profile(300, 50, 30, "cpu", 3)
+    lanes = (32, 64) if args.quick else (32, 64, 128)
+    sweeps = {d: block_dim_sweep(d, 5, lanes) for d in extra}
     kernels_ms = {d: kernel_times(d) for d in extra if wp.get_device(d).is_cuda}
 
     args.out.mkdir(parents=True, exist_ok=True)
