@@ -451,7 +451,12 @@ def test_failing_store_refuses_work_and_acknowledges_nothing_undurable(tmp_path,
                 with pytest.raises(grpc.RpcError) as info:
                     call()
                 assert info.value.code() == Code.UNAVAILABLE, info.value
-            assert c.get_map("full-dev", view=ONLINE).last_seq == 3  # reads still work
+            # reads still work, and what was accepted before the failure is applied (a push
+            # is acknowledged once durable, before its step: wait for that)
+            deadline = time.monotonic() + 10.0
+            while c.get_map("full-dev", view=ONLINE).last_seq < 3 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert c.get_map("full-dev", view=ONLINE).last_seq == 3
     finally:
         svc.stop()
     rec = recover(state)
