@@ -607,7 +607,10 @@ class MappingCore:
                 work = self._take()
                 if not work:
                     continue
-                stepped, errors = await loop.run_in_executor(self._executor, self._step, work)
+                try:
+                    stepped, errors = await loop.run_in_executor(self._executor, self._step, work)
+                except Exception as exc:  # outside any stepper call: fail the whole step
+                    stepped, errors = [], [([(d, b) for d, b, _ in work], exc)]
                 for items, exc in errors:  # a stepper bug must not kill the service
                     log.error("filter step failed", exc_info=exc, extra={"devices": len(items)})
                 failed = {id(device) for items, _ in errors for device, _ in items}

@@ -716,3 +716,46 @@ def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(scans, pi
         np.testing.assert_allclose(device.filter.mixture.means, alone.filter.mixture.means)
         assert device.snapshot.birth_ids.tolist() == alone.snapshot.birth_ids.tolist()
         assert [e.step for e in device.history] == [e.step for e in alone.history]
+
+
+def test_a_failing_stepper_fails_its_batches_and_the_loop_goes_on(scans):
+    """A stepper that raises (a bug) fails the futures of the batches it was given; the step
+    loop survives and applies the next ones."""
+    import asyncio
+
+    from radarmap.filter import NumpyBatchStepper
+    from radarmap.filter.config import preset_config
+    from radarmap.service.core import MappingCore
+    from radarmap.service.validation import validate_batch
+
+    class FailsOnRange:
+        """The numpy stepper, raising when a detection has range 7.77 m."""
+
+        def __init__(self, config):
+            self.inner = NumpyBatchStepper(config)
+
+        def step(self, states, ue_xy, detections):
+            if any(np.any(d[:, 0] == 7.77) for d in detections):
+                raise ValueError("stepper bug")
+            return self.inner.step(states, ue_xy, detections)
+
+    config = preset_config("paper")
+    core = MappingCore(ServiceConfig(backend="numpy", batch_linger_ms=0), FailsOnRange, config)
+    good = scans[0]
+
+    async def main() -> None:
+        core.start()
+        bad = core.accept(
+            validate_batch(make_batch("bad", 1, good.ue_xy, [(7.77, 0.1)])), want_future=True
+        )
+        with pytest.raises(RuntimeError, match="filter step failed"):
+            await bad.future
+        ok = core.accept(
+            validate_batch(make_batch("good", 1, good.ue_xy, good.detections)), want_future=True
+        )
+        assert await ok.future is True
+        await core.drain_and_stop()
+
+    asyncio.run(main())
+    assert core.stats.applied == 1
+    assert core.devices["good"].snapshot.steps == 1 and core.devices["bad"].snapshot.steps == 0
