@@ -26,6 +26,7 @@ per-device lock that readers (GetMap, Zenoh queries) take briefly.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import importlib
 import logging
 import threading
@@ -647,12 +648,9 @@ class MappingCore:
     async def quiesced(self, fn: Callable[[], object]) -> object:
         """Loop thread: run ``fn`` on the record thread while no step is filtered or recorded
         (so every device's filter state and history are of the same step)."""
-        loop = asyncio.get_running_loop()
-        if self._gate is None:  # the step loop has not started
-            return await loop.run_in_executor(self._record_executor, fn)
-        async with self._gate:
+        async with self._gate or contextlib.nullcontext():  # no gate: the loop has not started
             await self._finish_recording()
-            return await loop.run_in_executor(self._record_executor, fn)
+            return await asyncio.get_running_loop().run_in_executor(self._record_executor, fn)
 
     def _take(self) -> list[tuple[Device, ValidBatch, asyncio.Future | None]]:
         """One batch (the oldest, i.e. lowest seq) from each ready device."""
