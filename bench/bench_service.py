@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -37,6 +38,7 @@ from benchlib import use_source_tree
 use_source_tree()
 from radarmap.filter import GaussianMixture, StepResult  # noqa: E402
 from radarmap.service.config import ServiceConfig  # noqa: E402
+from radarmap.service.core import LatencyHistogram  # noqa: E402
 from radarmap.service.server import ServiceThread  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -132,8 +134,10 @@ def _varint(v: int) -> bytes:
     return bytes(out)
 
 
-def _zenoh_load(endpoint, devices, rate, detections, duration, burst, queue, part=(0, 1)) -> None:
-    """The load generator (a separate process): N simulated UEs over one Zenoh session.
+def _zenoh_load(endpoints, devices, rate, detections, duration, burst, queue, part=(0, 1)) -> None:
+    """The load generator (a separate process): N simulated UEs over one Zenoh session,
+    connected to every service endpoint (one per partition; Zenoh routes each UE's samples to
+    the service that subscribes to its key).
 
     One publisher per UE (its own key), reliable, CongestionControl.BLOCK; payloads
     pre-serialized (per publish only the seq/timestamp header is encoded). Pacing on the
@@ -149,7 +153,7 @@ def _zenoh_load(endpoint, devices, rate, detections, duration, burst, queue, par
 
     index, parts = part  # this generator publishes for UEs index, index + parts, ...
     fleet = make_fleet(load_scenario("corridor"), devices, detections=detections)[index::parts]
-    session = zenoh.open(zenoh_config("peer", connect=[endpoint]))
+    session = zenoh.open(zenoh_config("peer", connect=list(endpoints)))
     pubs = [declare_detections_publisher(session, ue.device_id) for ue in fleet]
     prefixes = [_header_prefix(ue.device_id) for ue in fleet]
     n_scans = [len(ue.bodies) for ue in fleet]
@@ -194,29 +198,116 @@ def _zenoh_load(endpoint, devices, rate, detections, duration, burst, queue, par
     )
 
 
+class _CoreProbe:
+    """What a run reports of one service's core, measured between start() and report()."""
+
+    def __init__(self, core) -> None:
+        self.core = core
+
+    def start(self) -> None:
+        self.cpu0, self.threads0, self.wall0 = time.process_time(), thread_cpu(), time.monotonic()
+        self.step0, self.record0 = self.core.stats.step_seconds, self.core.stats.record_seconds
+
+    def applied(self) -> int:
+        return self.core.stats.applied
+
+    def report(self) -> dict:
+        s = self.core.stats
+        wall = time.monotonic() - self.wall0
+        return {
+            "received": s.zenoh_received,
+            "accepted": s.accepted,
+            "applied": s.applied,
+            "dropped": dict(s.zenoh_dropped),
+            "stepper_calls": s.stepper_calls,
+            "maps_published": s.maps_published,
+            "latency": s.latency.state(),
+            "wall_s": wall,
+            "cpu_s": time.process_time() - self.cpu0,
+            "threads_cpu_percent": cpu_delta(self.threads0, thread_cpu(), wall),
+            "step_busy_s": s.step_seconds - self.step0,
+            "record_busy_s": s.record_seconds - self.record0,
+        }
+
+
+def _partition_main(cfg: ServiceConfig, backend: str, conn) -> None:
+    """A service process of a partitioned run: one ServiceThread, driven over ``conn``."""
+    with ServiceThread(cfg, _factory(backend)) as svc:
+        probe = _CoreProbe(svc.core)
+        conn.send("ready")
+        while (msg := conn.recv()) != "stop":
+            conn.send(getattr(probe, msg)())
+
+
+class _PartitionProcess:
+    """A _CoreProbe of a service in its own process (``--partitions`` > 1)."""
+
+    def __init__(self, ctx, cfg: ServiceConfig, backend: str) -> None:
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_partition_main, args=(cfg, backend, child))
+
+    def __enter__(self) -> _PartitionProcess:
+        self._proc.start()
+        if not self._conn.poll(300) or self._conn.recv() != "ready":
+            raise RuntimeError("a service process did not start")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._conn.send("stop")
+        self._proc.join(60)
+
+    def _call(self, name: str):
+        self._conn.send(name)
+        return self._conn.recv()
+
+    def start(self) -> None:
+        self._call("start")
+
+    def applied(self) -> int:
+        return self._call("applied")
+
+    def report(self) -> dict:
+        return self._call("report")
+
+
+def partition_patterns(k: int, partitions: int) -> list[str]:
+    """Partition k of ``partitions``: the device ids ending in a digit d with d % n == k."""
+    return [f"$*{d}" for d in range(10) if d % partitions == k]
+
+
 def bench_zenoh(args) -> dict:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = ServiceConfig(
-        grpc_address="127.0.0.1:0",
-        zenoh_listen=[endpoint],
-        backend=_service_backend(args.backend),
-        log_level="WARNING",
-        zenoh_publish_maps=not args.no_maps,
-        zenoh_map_interval_ms=args.map_interval_ms,
-        batch_linger_ms=args.linger_ms,
-        batch_min_devices=args.min_devices,
-        step_threads=args.step_threads,
-        pipeline_steps=args.pipeline,
-    )
-    with ServiceThread(cfg, _factory(args.backend)) as svc:
-        core = svc.core
-        ctx = mp.get_context("spawn")
+    if not 1 <= args.partitions <= 10:
+        raise SystemExit("--partitions: 1 to 10 (device ids are split by their last digit)")
+    endpoints = [f"tcp/127.0.0.1:{free_port()}" for _ in range(args.partitions)]
+    cfgs = [
+        ServiceConfig(
+            grpc_address="127.0.0.1:0",
+            zenoh_listen=[endpoint],
+            device_patterns=partition_patterns(k, args.partitions),
+            backend=_service_backend(args.backend),
+            log_level="WARNING",
+            zenoh_publish_maps=not args.no_maps,
+            zenoh_map_interval_ms=args.map_interval_ms,
+            batch_linger_ms=args.linger_ms,
+            batch_min_devices=args.min_devices,
+            step_threads=args.step_threads,
+            pipeline_steps=args.pipeline,
+        )
+        for k, endpoint in enumerate(endpoints)
+    ]
+    ctx = mp.get_context("spawn")
+    with contextlib.ExitStack() as stack:
+        if args.partitions == 1:  # in this process: its threads' CPU is reported by name
+            svc = stack.enter_context(ServiceThread(cfgs[0], _factory(args.backend)))
+            probes = [_CoreProbe(svc.core)]
+        else:
+            probes = [stack.enter_context(_PartitionProcess(ctx, c, args.backend)) for c in cfgs]
         queue = ctx.Queue()
         procs = [
             ctx.Process(
                 target=_zenoh_load,
                 args=(
-                    endpoint,
+                    endpoints,
                     args.devices,
                     args.rate,
                     args.detections,
@@ -232,8 +323,8 @@ def bench_zenoh(args) -> dict:
             proc.start()
         for _ in procs:
             assert queue.get(timeout=300)["ready"]
-        cpu0, tc0, w0 = time.process_time(), thread_cpu(), time.monotonic()
-        step0, record0 = core.stats.step_seconds, core.stats.record_seconds
+        for probe in probes:
+            probe.start()
         parts = [queue.get(timeout=args.duration + 300) for _ in procs]
         load = {
             "published": sum(p["published"] for p in parts),
@@ -244,38 +335,54 @@ def bench_zenoh(args) -> dict:
         }
         load["publish_rate"] = round(load["published"] / load["publish_wall_s"], 1)
         deadline = time.monotonic() + args.drain_timeout
-        while time.monotonic() < deadline and core.stats.applied < load["published"]:
+        while time.monotonic() < deadline and sum(p.applied() for p in probes) < load["published"]:
             time.sleep(0.02)
-        wall = time.monotonic() - w0
-        cpu, tc1 = time.process_time() - cpu0, thread_cpu()
+        reports = [probe.report() for probe in probes]
         for proc in procs:
             proc.join(30)
-        s = core.stats
-        lat = s.latency.summary()
-        return {
-            "mode": "zenoh",
-            "backend": args.backend,
-            "devices": args.devices,
-            "rate_hz": args.rate,
-            "detections": args.detections,
-            "duration_s": args.duration,
-            "pacing": "burst" if args.burst else "spread",
-            **load,
-            "received": s.zenoh_received,
-            "accepted": s.accepted,
-            "applied": s.applied,
-            "lost": load["published"] - s.applied,
-            "dropped": dict(s.zenoh_dropped),
-            "stepper_calls": s.stepper_calls,
-            "mean_devices_per_step": round(s.applied / max(s.stepper_calls, 1), 1),
-            "maps_published": s.maps_published,
-            **latency_fields(lat),
-            "service_wall_s": round(wall, 2),
-            "service_cpu_percent": round(100 * cpu / wall, 1),
-            "service_threads_cpu_percent": cpu_delta(tc0, tc1, wall),
-            "step_worker_busy_percent": round(100 * (s.step_seconds - step0) / wall, 1),
-            "record_worker_busy_percent": round(100 * (s.record_seconds - record0) / wall, 1),
-        }
+    applied = sum(r["applied"] for r in reports)
+    dropped: dict[str, int] = {}
+    for r in reports:
+        for reason, n in r["dropped"].items():
+            dropped[reason] = dropped.get(reason, 0) + n
+    threads: dict[str, float] = {}
+    for r in reports:
+        for name, pct in r["threads_cpu_percent"].items():
+            threads[name] = round(threads.get(name, 0.0) + pct, 1)
+    wall = max(r["wall_s"] for r in reports)
+    calls = sum(r["stepper_calls"] for r in reports)
+    lat = LatencyHistogram.merged([r["latency"] for r in reports]).summary()
+    return {
+        "mode": "zenoh",
+        "backend": args.backend,
+        "devices": args.devices,
+        "partitions": args.partitions,
+        "rate_hz": args.rate,
+        "detections": args.detections,
+        "duration_s": args.duration,
+        "pacing": "burst" if args.burst else "spread",
+        **load,
+        "received": sum(r["received"] for r in reports),
+        "accepted": sum(r["accepted"] for r in reports),
+        "applied": applied,
+        "lost": load["published"] - applied,
+        "dropped": dropped,
+        "stepper_calls": calls,
+        "mean_devices_per_step": round(applied / max(calls, 1), 1),
+        "maps_published": sum(r["maps_published"] for r in reports),
+        **latency_fields(lat),
+        "service_wall_s": round(wall, 2),
+        "service_cpu_percent": round(100 * sum(r["cpu_s"] for r in reports) / wall, 1),
+        "partition_cpu_percent": [round(100 * r["cpu_s"] / r["wall_s"], 1) for r in reports],
+        "service_threads_cpu_percent": dict(sorted(threads.items(), key=lambda kv: -kv[1])),
+        # the busiest partition's workers
+        "step_worker_busy_percent": round(
+            100 * max(r["step_busy_s"] / r["wall_s"] for r in reports), 1
+        ),
+        "record_worker_busy_percent": round(
+            100 * max(r["record_busy_s"] / r["wall_s"] for r in reports), 1
+        ),
+    }
 
 
 def _grpc_load(target, mode, concurrency, per_message, duration, devices, queue) -> None:
@@ -419,6 +526,13 @@ def main() -> int:
     )
     p.add_argument(
         "--generators", type=int, default=1, help="load generator processes (zenoh mode)"
+    )
+    p.add_argument(
+        "--partitions",
+        type=int,
+        default=1,
+        help="service processes, each serving the device ids of some last digits (zenoh "
+        "mode, service.partition); 1: the service in this process",
     )
     p.add_argument("--concurrency", type=int, default=64)
     p.add_argument("--per-message", type=int, default=64)

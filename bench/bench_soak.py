@@ -237,7 +237,7 @@ def run_soak(args) -> dict:
         if n_zenoh:
             zp = ctx.Process(
                 target=bs._zenoh_load,
-                args=(endpoint, n_zenoh, args.rate, args.detections, args.duration, False, zq),
+                args=([endpoint], n_zenoh, args.rate, args.detections, args.duration, False, zq),
             )
             procs.append(zp)
         if n_grpc:

@@ -7,6 +7,7 @@ import os
 from dataclasses import dataclass, field, fields
 
 from radarmap.filter.config import PRESETS
+from radarmap.service.partition import DevicePartition
 
 BACKENDS = ("numpy", "vectorized", "warp")
 ZENOH_MODES = ("peer", "client", "off")
@@ -42,6 +43,7 @@ class ServiceConfig:
     zenoh_publish_maps: bool = True
     zenoh_map_congestion: str = "drop"  # drop: latest-wins map updates; block: never lose one
     zenoh_map_interval_ms: float = 500.0  # drop: at most one map update per device per interval
+    device_patterns: list[str] = field(default_factory=lambda: ["*"])  # service.partition
     backend: str = "vectorized"  # radarmap.filter.vectorized; "numpy" is the reference
     filter_preset: str = "paper"
     auto_create: bool = True
@@ -89,6 +91,7 @@ class ServiceConfig:
                 raise ValueError(f"{name}: must be >= 1")
         if not self.zenoh_map_interval_ms >= 0:
             raise ValueError("zenoh_map_interval_ms: must be >= 0")
+        DevicePartition(self.device_patterns)  # raises ValueError naming device_patterns
         if not self.batch_linger_ms >= 0:
             raise ValueError("batch_linger_ms: must be >= 0")
         if not self.shutdown_grace_s >= 0:
@@ -120,6 +123,9 @@ _HELP = {
     "zenoh_map_congestion": "congestion control of map updates: drop (latest wins) or block",
     "zenoh_map_interval_ms": "with --zenoh-map-congestion drop: publish each device's map at "
     "most once per this many ms, the latest one (0: after every step); block publishes all",
+    "device_patterns": "the device ids this process serves, as Zenoh key-expression chunks, "
+    "comma-separated: * (every device), $*0 (ids ending in 0), north-$* (ids starting with "
+    "north-). Several processes with disjoint patterns split a fleet (docs/operations.md)",
     "backend": "batched filter stepper: numpy (reference), vectorized "
     "(radarmap.filter.vectorized, numpy over all UEs at once) or warp (radarmap.kernels)",
     "filter_preset": "filter parameters of devices created without a config: paper, matched "

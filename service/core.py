@@ -43,6 +43,7 @@ from radarmap.filter.config import preset_config
 from radarmap.landmark import LandmarkType
 from radarmap.mapping import LandmarkEstimates, OnlineMap, extract_landmark_table, postprocess
 from radarmap.service.config import ServiceConfig
+from radarmap.service.partition import DevicePartition
 from radarmap.service.validation import ValidBatch, config_key, phd_config_to_proto
 from radarmap_client.v1 import types_pb2
 
@@ -77,6 +78,10 @@ class Overloaded(ServiceError):  # noqa: N818
 
 class Draining(ServiceError):  # noqa: N818
     pass
+
+
+class NotServed(ServiceError):  # noqa: N818
+    """The device id is outside this process's ``device_patterns`` (service.partition)."""
 
 
 class StorageUnavailable(ServiceError):  # noqa: N818
@@ -270,6 +275,32 @@ class LatencyHistogram:
             self.max_ns = max(self.max_ns, int(lat.max()))
             self.negative += int((lat < 0).sum())
 
+    def state(self) -> dict:
+        """The histogram as plain data (picklable, for :meth:`merged`)."""
+        with self._lock:
+            return {
+                "edges": self.edges,
+                "counts": self.counts.copy(),
+                "count": self.count,
+                "sum_ns": self.sum_ns,
+                "max_ns": self.max_ns,
+                "negative": self.negative,
+            }
+
+    @classmethod
+    def merged(cls, states: list[dict]) -> LatencyHistogram:
+        """One histogram of the batches of several (e.g. one per service process)."""
+        out = cls()
+        for st in states:
+            if not np.array_equal(st["edges"], out.edges):
+                raise ValueError("states: histograms with other bins cannot be merged")
+            out.counts += st["counts"]
+            out.count += st["count"]
+            out.sum_ns += st["sum_ns"]
+            out.max_ns = max(out.max_ns, st["max_ns"])
+            out.negative += st["negative"]
+        return out
+
     def reset(self) -> None:
         with self._lock:
             self.counts[:] = 0
@@ -368,6 +399,7 @@ class MappingCore:
         self.config = config
         self.stepper_factory = stepper_factory or make_stepper_factory(config.backend)
         self.default_config = default_config or preset_config(config.filter_preset)
+        self.partition = DevicePartition(config.device_patterns)
         self.devices: dict[str, Device] = {}
         self.stats = Stats()
         self.accepting = True
@@ -426,6 +458,7 @@ class MappingCore:
             raise DeviceExists(
                 f"device_id: {device_id!r} exists with a different config (use replace)"
             )
+        self._check_served(device_id, "device_id")
         self._check_storage()
         if existing is not None:
             self.delete_device(device_id)
@@ -434,6 +467,13 @@ class MappingCore:
         self.devices[device_id] = device
         log.info("device created", extra={"device_id": device_id, "replace": replace})
         return device, True
+
+    def _check_served(self, device_id: str, path: str) -> None:
+        if not self.partition.serves(device_id):
+            raise NotServed(
+                f"{path}: {device_id!r} is not served by this process"
+                f" (device_patterns {self.partition.patterns})"
+            )
 
     def get(self, device_id: str) -> Device:
         device = self.devices.get(device_id)
@@ -541,6 +581,7 @@ class MappingCore:
         device = self.devices.get(batch.device_id)
         created = False
         if device is None:
+            self._check_served(batch.device_id, "batch.device_id")
             if not self.config.auto_create:
                 raise DeviceNotFound(
                     f"batch.device_id: no device {batch.device_id!r} (auto-create is off)"

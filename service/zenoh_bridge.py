@@ -31,12 +31,11 @@ from google.protobuf.message import DecodeError
 from radarmap.service.config import ServiceConfig
 from radarmap.service.core import Device, MappingCore, MapSnapshot, ServiceError, snapshot_proto
 from radarmap.service.validation import ValidationError, parse_and_validate
-from radarmap_client.batches import DETECTIONS_KEY_PATTERN, map_key
+from radarmap_client.batches import map_key
 from radarmap_client.v1 import types_pb2
 
 log = logging.getLogger("radarmap.service.zenoh")
 
-MAP_KEY = map_key("*")
 RX_CAPACITY = 16384
 """Samples Zenoh may queue for the rx thread before it back-pressures the publishers."""
 RX_BULK = 512
@@ -157,9 +156,9 @@ class ZenohBridge:
         self.cfg = cfg
         self.loop = loop
         self.session: Any = None
-        self._subscriber: Any = None
-        self._rx_thread: threading.Thread | None = None
-        self._queryable: Any = None
+        self._subscribers: list[Any] = []
+        self._rx_threads: list[threading.Thread] = []
+        self._queryables: list[Any] = []
         self._inbox: deque = deque()
         self._scheduled = False
         self._received = 0  # Zenoh thread only; copied to stats on the loop
@@ -171,17 +170,22 @@ class ZenohBridge:
 
         self._zenoh = zenoh
         self.session = zenoh.open(zenoh_session_config(self.cfg))
-        self._queryable = self.session.declare_queryable(MAP_KEY, self._on_query)
-        # a FIFO channel drained by our own thread in bulk: one GIL acquisition and one
-        # loop wake-up per bulk instead of per sample (full channel: Zenoh back-pressure)
-        self._subscriber = self.session.declare_subscriber(
-            DETECTIONS_KEY_PATTERN, zenoh.handlers.FifoChannel(RX_CAPACITY)
-        )
-        self._rx_thread = threading.Thread(
-            target=self._rx_main, args=(self._subscriber.handler,), name="radarmap-zenoh-rx"
-        )
-        self._rx_thread.daemon = True
-        self._rx_thread.start()
+        partition = self.core.partition
+        for key in partition.map_keys:
+            self._queryables.append(self.session.declare_queryable(key, self._on_query))
+        # per pattern, a FIFO channel drained by our own thread in bulk: one GIL acquisition
+        # and one loop wake-up per bulk instead of per sample (full channel: back-pressure)
+        for key in partition.detections_keys:
+            subscriber = self.session.declare_subscriber(
+                key, zenoh.handlers.FifoChannel(RX_CAPACITY)
+            )
+            thread = threading.Thread(
+                target=self._rx_main, args=(subscriber.handler,), name="radarmap-zenoh-rx"
+            )
+            thread.daemon = True
+            thread.start()
+            self._subscribers.append(subscriber)
+            self._rx_threads.append(thread)
         self._map_congestion = (
             zenoh.CongestionControl.BLOCK
             if self.cfg.zenoh_map_congestion == "block"
@@ -203,26 +207,28 @@ class ZenohBridge:
                 "mode": self.cfg.zenoh_mode,
                 "listen": self.cfg.zenoh_listen,
                 "connect": self.cfg.zenoh_connect,
+                "device_patterns": partition.patterns,
                 "zid": str(self.session.info.zid()),
             },
         )
 
     def stop_ingest(self) -> None:
         """Stop taking new samples (the session stays open to publish the final maps)."""
-        if self._subscriber is not None:
-            self._subscriber.undeclare()  # the rx thread takes what is queued, then ends
-            self._subscriber = None
-        if self._rx_thread is not None:
-            self._rx_thread.join(10)
-            self._rx_thread = None
+        for subscriber in self._subscribers:
+            subscriber.undeclare()  # its rx thread takes what is queued, then ends
+        self._subscribers = []
+        for thread in self._rx_threads:
+            thread.join(10)
+        self._rx_threads = []
 
     def close(self) -> None:
         self.stop_ingest()
         if self._map_thread is not None:  # publish the maps still waiting, then stop
             self._map_thread.stop(flush=True)
             self._map_thread = None
-        if self._queryable is not None:
-            self._queryable.undeclare()
+        for queryable in self._queryables:
+            queryable.undeclare()
+        self._queryables = []
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -306,6 +312,7 @@ class ZenohBridge:
                         "Overloaded": "overload",
                         "Draining": "draining",
                         "DeviceNotFound": "unknown_device",
+                        "NotServed": "not_served",
                         "StorageUnavailable": "durability",
                     }.get(reason, reason)
                     item = ("drop", reason, f"{item[1].device_id}: {exc}")
@@ -357,7 +364,12 @@ class ZenohBridge:
             parts = key.split("/")
             wanted = parts[3] if len(parts) == 5 else "*"
             if "*" in wanted:
-                devices = list(self.core.devices.values())
+                asked = query.key_expr
+                devices = [
+                    d
+                    for d in list(self.core.devices.values())
+                    if asked.includes(self._zenoh.KeyExpr(map_key(d.device_id)))
+                ]
             else:
                 device = self.core.devices.get(wanted)
                 if device is None:
