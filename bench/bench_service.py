@@ -201,8 +201,9 @@ def _zenoh_load(endpoints, devices, rate, detections, duration, burst, queue, pa
 class _CoreProbe:
     """What a run reports of one service's core, measured between start() and report()."""
 
-    def __init__(self, core) -> None:
+    def __init__(self, core, target: str) -> None:
         self.core = core
+        self.target = target  # the service's gRPC address
 
     def start(self) -> None:
         self.cpu0, self.threads0, self.wall0 = time.process_time(), thread_cpu(), time.monotonic()
@@ -233,8 +234,8 @@ class _CoreProbe:
 def _partition_main(cfg: ServiceConfig, backend: str, conn) -> None:
     """A service process of a partitioned run: one ServiceThread, driven over ``conn``."""
     with ServiceThread(cfg, _factory(backend)) as svc:
-        probe = _CoreProbe(svc.core)
-        conn.send("ready")
+        probe = _CoreProbe(svc.core, svc.target)
+        conn.send(("ready", svc.target))
         while (msg := conn.recv()) != "stop":
             conn.send(getattr(probe, msg)())
 
@@ -248,8 +249,9 @@ class _PartitionProcess:
 
     def __enter__(self) -> _PartitionProcess:
         self._proc.start()
-        if not self._conn.poll(300) or self._conn.recv() != "ready":
+        if not self._conn.poll(300):
             raise RuntimeError("a service process did not start")
+        _, self.target = self._conn.recv()
         return self
 
     def __exit__(self, *exc) -> None:
@@ -275,9 +277,22 @@ def partition_patterns(k: int, partitions: int) -> list[str]:
     return [f"$*{d}" for d in range(10) if d % partitions == k]
 
 
-def bench_zenoh(args) -> dict:
+def _start_services(stack: contextlib.ExitStack, ctx, cfgs: list, backend: str) -> list:
+    """One probe per service: in this process for one (its threads' CPU reported by name),
+    else one process each."""
+    if len(cfgs) == 1:
+        svc = stack.enter_context(ServiceThread(cfgs[0], _factory(backend)))
+        return [_CoreProbe(svc.core, svc.target)]
+    return [stack.enter_context(_PartitionProcess(ctx, c, backend)) for c in cfgs]
+
+
+def _check_partitions(args) -> None:
     if not 1 <= args.partitions <= 10:
         raise SystemExit("--partitions: 1 to 10 (device ids are split by their last digit)")
+
+
+def bench_zenoh(args) -> dict:
+    _check_partitions(args)
     endpoints = [f"tcp/127.0.0.1:{free_port()}" for _ in range(args.partitions)]
     cfgs = [
         ServiceConfig(
@@ -297,11 +312,7 @@ def bench_zenoh(args) -> dict:
     ]
     ctx = mp.get_context("spawn")
     with contextlib.ExitStack() as stack:
-        if args.partitions == 1:  # in this process: its threads' CPU is reported by name
-            svc = stack.enter_context(ServiceThread(cfgs[0], _factory(args.backend)))
-            probes = [_CoreProbe(svc.core)]
-        else:
-            probes = [stack.enter_context(_PartitionProcess(ctx, c, args.backend)) for c in cfgs]
+        probes = _start_services(stack, ctx, cfgs, args.backend)
         queue = ctx.Queue()
         procs = [
             ctx.Process(
@@ -385,7 +396,9 @@ def bench_zenoh(args) -> dict:
     }
 
 
-def _grpc_load(target, mode, concurrency, per_message, duration, devices, queue) -> None:
+def _grpc_load(targets, mode, concurrency, per_message, duration, devices, queue) -> None:
+    """The gRPC load (a separate process): ``concurrency`` workers, worker w pushing for
+    devices ending in digit w % 10, to the target of that digit's partition."""
     import grpc
 
     from radarmap_client import make_batch
@@ -397,14 +410,19 @@ def _grpc_load(target, mode, concurrency, per_message, duration, devices, queue)
     template = make_batch("x", 0, (60.0, 36.0), dets)
 
     async def main() -> int:
-        channels = [grpc.aio.insecure_channel(target) for _ in range(4)]
-        stubs = [pb_grpc.MappingServiceStub(ch) for ch in channels]
+        channels = [[grpc.aio.insecure_channel(t) for _ in range(4)] for t in targets]
+        stubs = [[pb_grpc.MappingServiceStub(ch) for ch in chs] for chs in channels]
+
+        def stub_of(w: int):
+            mine = stubs[(w % 10) % len(targets)]  # bench_service.partition_patterns
+            return mine[(w // 10) % len(mine)]
+
         end = time.perf_counter() + duration
         count = 0
 
         async def unary_worker(w: int) -> None:
             nonlocal count
-            stub = stubs[w % len(stubs)]
+            stub = stub_of(w)
             seq = 0
             b = pb.PushBatchRequest()
             b.batch.CopyFrom(template)
@@ -417,7 +435,7 @@ def _grpc_load(target, mode, concurrency, per_message, duration, devices, queue)
 
         async def stream_worker(w: int) -> None:
             nonlocal count
-            stub = stubs[w % len(stubs)]
+            stub = stub_of(w)
 
             async def gen():
                 nonlocal count
@@ -439,7 +457,7 @@ def _grpc_load(target, mode, concurrency, per_message, duration, devices, queue)
         t0 = time.perf_counter()
         await asyncio.gather(*(worker(w) for w in range(concurrency)))
         wall = time.perf_counter() - t0
-        for ch in channels:
+        for ch in (ch for chs in channels for ch in chs):
             await ch.close()
         queue.put({"sent": count, "wall_s": wall})
         return count
@@ -448,23 +466,32 @@ def _grpc_load(target, mode, concurrency, per_message, duration, devices, queue)
 
 
 def bench_grpc(args) -> dict:
-    cfg = ServiceConfig(
-        grpc_address="127.0.0.1:0",
-        zenoh_mode="off",
-        log_level="WARNING",
-        backend="numpy" if args.backend == "null" else args.backend,
-        max_pending_per_device=10**9,
-        batch_linger_ms=args.linger_ms,
-        batch_min_devices=args.min_devices,
-        step_threads=args.step_threads,
-        pipeline_steps=args.pipeline,
-    )
-    with ServiceThread(cfg, _factory(args.backend)) as svc:
-        queue = mp.get_context("spawn").Queue()
-        proc = mp.get_context("spawn").Process(
+    _check_partitions(args)
+    cfgs = [
+        ServiceConfig(
+            grpc_address="127.0.0.1:0",
+            zenoh_mode="off",
+            device_patterns=partition_patterns(k, args.partitions),
+            log_level="WARNING",
+            backend=_service_backend(args.backend),
+            max_pending_per_device=10**9,
+            batch_linger_ms=args.linger_ms,
+            batch_min_devices=args.min_devices,
+            step_threads=args.step_threads,
+            pipeline_steps=args.pipeline,
+        )
+        for k in range(args.partitions)
+    ]
+    ctx = mp.get_context("spawn")
+    with contextlib.ExitStack() as stack:
+        probes = _start_services(stack, ctx, cfgs, args.backend)
+        for probe in probes:
+            probe.start()
+        queue = ctx.Queue()
+        proc = ctx.Process(
             target=_grpc_load,
             args=(
-                svc.target,
+                [p.target for p in probes],
                 args.mode,
                 args.concurrency,
                 args.per_message,
@@ -476,17 +503,20 @@ def bench_grpc(args) -> dict:
         proc.start()
         load = queue.get(timeout=args.duration + 120)
         proc.join(30)
-        s = svc.core.stats
-        return {
-            "mode": args.mode,
-            "backend": args.backend,
-            "concurrency": args.concurrency,
-            "per_message": args.per_message if args.mode == "grpc-stream" else 1,
-            **load,
-            "accepted": s.accepted,
-            "batches_per_s": s.accepted / load["wall_s"],
-            "applied_at_end": s.applied,
-        }
+        reports = [probe.report() for probe in probes]
+    accepted = sum(r["accepted"] for r in reports)
+    return {
+        "mode": args.mode,
+        "backend": args.backend,
+        "partitions": args.partitions,
+        "concurrency": args.concurrency,
+        "per_message": args.per_message if args.mode == "grpc-stream" else 1,
+        **load,
+        "accepted": accepted,
+        "batches_per_s": accepted / load["wall_s"],
+        "applied_at_end": sum(r["applied"] for r in reports),
+        "partition_cpu_percent": [round(100 * r["cpu_s"] / r["wall_s"], 1) for r in reports],
+    }
 
 
 def main() -> int:
@@ -531,8 +561,8 @@ def main() -> int:
         "--partitions",
         type=int,
         default=1,
-        help="service processes, each serving the device ids of some last digits (zenoh "
-        "mode, service.partition); 1: the service in this process",
+        help="service processes, each serving the device ids of some last digits "
+        "(service.partition); 1: the service in this process",
     )
     p.add_argument("--concurrency", type=int, default=64)
     p.add_argument("--per-message", type=int, default=64)
