@@ -4,12 +4,12 @@ with its own gRPC server and Zenoh peer on loopback) by ``device_patterns``."""
 from __future__ import annotations
 
 import argparse
-import socket
 import time
 
 import grpc
 import numpy as np
 import pytest
+from loopback import free_port, wait_for
 
 from radarmap.service.config import ServiceConfig, add_arguments, from_args
 from radarmap.service.core import LatencyHistogram
@@ -20,21 +20,6 @@ from radarmap_client.publisher import zenoh_config
 from radarmap_client.v1 import types_pb2
 
 pytestmark = pytest.mark.timeout(60)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(predicate, timeout_s: float = 10.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def test_patterns_select_device_ids():
