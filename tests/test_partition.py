@@ -4,6 +4,7 @@ with its own gRPC server and Zenoh peer on loopback) by ``device_patterns``."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 
 import grpc
@@ -61,21 +62,20 @@ def test_patterns_from_flag_and_environment():
 @pytest.fixture(scope="module")
 def halves():
     """Two services: ids ending in an odd digit, ids ending in an even one."""
-    services = []
-    for patterns in (["$*1", "$*3", "$*5", "$*7", "$*9"], ["$*0", "$*2", "$*4", "$*6", "$*8"]):
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        cfg = ServiceConfig(
-            grpc_address="127.0.0.1:0",
-            zenoh_listen=[endpoint],
-            device_patterns=patterns,
-            zenoh_map_congestion="block",
-        )
-        svc = ServiceThread(cfg).__enter__()
-        svc.endpoint = endpoint
-        services.append(svc)
-    yield services
-    for svc in services:
-        svc.__exit__(None, None, None)
+    with contextlib.ExitStack() as stack:
+        services = []
+        for digits in ("13579", "02468"):
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
+            cfg = ServiceConfig(
+                grpc_address="127.0.0.1:0",
+                zenoh_listen=[endpoint],
+                device_patterns=[f"$*{d}" for d in digits],
+                zenoh_map_congestion="block",
+            )
+            svc = stack.enter_context(ServiceThread(cfg))
+            svc.endpoint = endpoint
+            services.append(svc)
+        yield services
 
 
 def test_grpc_refuses_devices_of_another_partition(halves):
