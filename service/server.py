@@ -213,13 +213,24 @@ class Service:
                 await fut
             except Exception:  # a step failure is logged by the step loop
                 pass
+        outside = [d.device_id for d in recovery if not core.partition.serves(d.device_id)]
         self.recovered = {
             "devices": len(recovery.devices),
             "snapshots": sum(d.snapshot is not None for d in recovery),
             "replayed": replayed,
             "problems": len(recovery.problems),
+            "outside_patterns": len(outside),
         }
         log.info("state recovered", extra={"state_dir": self.cfg.state_dir, **self.recovered})
+        if outside:  # kept (their state is here) but no Zenoh samples reach them
+            log.warning(
+                "recovered devices outside device_patterns",
+                extra={
+                    "device_patterns": core.partition.patterns,
+                    "count": len(outside),
+                    "first": sorted(outside)[:10],
+                },
+            )
 
     def _on_storage_failure(self) -> None:
         """Loop thread: the store failed; health NOT_SERVING (new work gets UNAVAILABLE)."""

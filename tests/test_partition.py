@@ -145,3 +145,20 @@ def test_latency_histograms_of_partitions_merge():
     other = LatencyHistogram(per_decade=10)
     with pytest.raises(ValueError, match="states"):
         LatencyHistogram.merged([other.state()])
+
+
+def test_restart_with_narrower_patterns_keeps_and_reports_devices_outside(tmp_path, caplog):
+    """Devices in the state dir that the new patterns exclude are restored (their state is
+    there) and counted in ``recovered["outside_patterns"]`` with a warning."""
+    cfg = ServiceConfig(
+        grpc_address="127.0.0.1:0", zenoh_mode="off", state_dir=str(tmp_path), log_json=False
+    )
+    with ServiceThread(cfg) as svc, RadarmapClient(svc.target, timeout_s=10) as client:
+        for device_id in ("keep-1", "left-2", "left-4"):
+            client.push(make_batch(device_id, 1, (60.0, 36.0), [(2.0, 1.5)]), wait_for_step=True)
+    cfg.device_patterns = ["$*1"]
+    with caplog.at_level("WARNING"), ServiceThread(cfg) as svc:
+        assert svc.service.recovered["outside_patterns"] == 2
+        assert set(svc.core.devices) == {"keep-1", "left-2", "left-4"}
+        assert svc.core.devices["left-2"].filter.steps == 1
+    assert any("outside device_patterns" in r.getMessage() for r in caplog.records)
