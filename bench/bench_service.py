@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -134,7 +135,9 @@ def _varint(v: int) -> bytes:
     return bytes(out)
 
 
-def _zenoh_load(endpoints, devices, rate, detections, duration, burst, queue, part=(0, 1)) -> None:
+def _zenoh_load(
+    endpoints, devices, rate, detections, duration, burst, queue, part=(0, 1), partitions=1
+) -> None:
     """The load generator (a separate process): N simulated UEs over one Zenoh session,
     connected to every service endpoint (one per partition; Zenoh routes each UE's samples to
     the service that subscribes to its key).
@@ -152,7 +155,11 @@ def _zenoh_load(endpoints, devices, rate, detections, duration, burst, queue, pa
     from radarmap_client.publisher import declare_detections_publisher, zenoh_config
 
     index, parts = part  # this generator publishes for UEs index, index + parts, ...
-    fleet = make_fleet(load_scenario("corridor"), devices, detections=detections)[index::parts]
+    everyone = make_fleet(load_scenario("corridor"), devices, detections=detections)
+    fleet = [
+        dataclasses.replace(ue, device_id=partitioned_id(ue.device_id, i, partitions))
+        for i, ue in enumerate(everyone)
+    ][index::parts]
     session = zenoh.open(zenoh_config("peer", connect=list(endpoints)))
     pubs = [declare_detections_publisher(session, ue.device_id) for ue in fleet]
     prefixes = [_header_prefix(ue.device_id) for ue in fleet]
@@ -273,8 +280,14 @@ class _PartitionProcess:
 
 
 def partition_patterns(k: int, partitions: int) -> list[str]:
-    """Partition k of ``partitions``: the device ids ending in a digit d with d % n == k."""
-    return [f"$*{d}" for d in range(10) if d % partitions == k]
+    """Partition k of ``partitions``: one pattern (each pattern is a subscription with its own
+    rx thread in the service), the ids of ``partitioned_id``; every id when there is one."""
+    return ["*"] if partitions == 1 else [f"p{k}-$*"]
+
+
+def partitioned_id(device_id: str, i: int, partitions: int) -> str:
+    """The id of the bench's i-th device: prefixed by its partition ``p{i % partitions}-``."""
+    return device_id if partitions == 1 else f"p{i % partitions}-{device_id}"
 
 
 def _start_services(stack: contextlib.ExitStack, ctx, cfgs: list, backend: str) -> list:
@@ -287,8 +300,8 @@ def _start_services(stack: contextlib.ExitStack, ctx, cfgs: list, backend: str) 
 
 
 def _check_partitions(args) -> None:
-    if not 1 <= args.partitions <= 10:
-        raise SystemExit("--partitions: 1 to 10 (device ids are split by their last digit)")
+    if args.partitions < 1:
+        raise SystemExit("--partitions: at least 1")
 
 
 def bench_zenoh(args) -> dict:
@@ -326,6 +339,7 @@ def bench_zenoh(args) -> dict:
                     args.burst,
                     queue,
                     (g, args.generators),
+                    args.partitions,
                 ),
             )
             for g in range(args.generators)
@@ -398,7 +412,7 @@ def bench_zenoh(args) -> dict:
 
 def _grpc_load(targets, mode, concurrency, per_message, duration, devices, queue) -> None:
     """The gRPC load (a separate process): ``concurrency`` workers, worker w pushing for
-    devices ending in digit w % 10, to the target of that digit's partition."""
+    devices of partition w % len(targets) (``partitioned_id``) to that partition's target."""
     import grpc
 
     from radarmap_client import make_batch
@@ -414,8 +428,8 @@ def _grpc_load(targets, mode, concurrency, per_message, duration, devices, queue
         stubs = [[pb_grpc.MappingServiceStub(ch) for ch in chs] for chs in channels]
 
         def stub_of(w: int):
-            mine = stubs[(w % 10) % len(targets)]  # bench_service.partition_patterns
-            return mine[(w // 10) % len(mine)]
+            mine = stubs[w % len(targets)]  # partitioned_id(..., w, len(targets))
+            return mine[(w // len(targets)) % len(mine)]
 
         end = time.perf_counter() + duration
         count = 0
@@ -426,7 +440,7 @@ def _grpc_load(targets, mode, concurrency, per_message, duration, devices, queue
             seq = 0
             b = pb.PushBatchRequest()
             b.batch.CopyFrom(template)
-            b.batch.device_id = f"u-{w % devices:04d}-{w}"
+            b.batch.device_id = partitioned_id(f"u-{w % devices:04d}-{w}", w, len(targets))
             while time.perf_counter() < end:
                 seq += 1
                 b.batch.seq = seq
@@ -446,7 +460,7 @@ def _grpc_load(targets, mode, concurrency, per_message, duration, devices, queue
                         seq += 1
                         b = msg.batches.add()
                         b.CopyFrom(template)
-                        b.device_id = f"s-{w}"
+                        b.device_id = partitioned_id(f"s-{w}", w, len(targets))
                         b.seq = seq
                     count += per_message
                     yield msg
@@ -561,8 +575,8 @@ def main() -> int:
         "--partitions",
         type=int,
         default=1,
-        help="service processes, each serving the device ids of some last digits "
-        "(service.partition); 1: the service in this process",
+        help="service processes, each serving the device ids with its prefix p{k}- "
+        "(service.partition); 1: the service in this process, every device",
     )
     p.add_argument("--concurrency", type=int, default=64)
     p.add_argument("--per-message", type=int, default=64)
