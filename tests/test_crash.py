@@ -22,7 +22,7 @@ import grpc
 import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from loopback import free_port
+from loopback import free_port, wait_for
 
 from radarmap.filter import FilterState, NumpyBatchStepper
 from radarmap.filter.config import preset_config
@@ -447,9 +447,10 @@ def test_failing_store_refuses_work_and_acknowledges_nothing_undurable(tmp_path,
                 assert info.value.code() == Code.UNAVAILABLE, info.value
             # reads still work, and what was accepted before the failure is applied (a push
             # is acknowledged once durable, before its step: wait for that)
-            deadline = time.monotonic() + 10.0
-            while c.get_map("full-dev", view=ONLINE).last_seq < 3 and time.monotonic() < deadline:
-                time.sleep(0.01)
+            wait_for(
+                lambda: c.get_map("full-dev", view=ONLINE).last_seq >= 3,
+                what="the batches accepted before the failure applied",
+            )
             assert c.get_map("full-dev", view=ONLINE).last_seq == 3
     finally:
         svc.stop()
