@@ -9,7 +9,8 @@ multi-launch step and the numpy stepper to rounding) and meet at a barrier betwe
 2. lanes over detections j: denominator lambda_c + sum_i P_D w_i q_ij (gated i, in order);
 3. lanes over components: the missed copy, then the posterior of each gated pair (row-major);
 4. lanes over candidates: prune and rank by weight (stable, descending; one lane sorts);
-5. lanes over (candidate, 64-bit word): the merge-gate bit rows; one lane picks the heads;
+5. lanes over (candidate, 64-bit word): the merge-gate bit rows; one lane picks the heads (one
+   lane alone: both in one greedy pass, gating a head only against the unabsorbed);
 6. lanes over clusters: moment matching, the cap, the write to UE b's padded output slot;
 7. lanes over detections: births of the ungated detections after the posterior.
 
@@ -38,6 +39,7 @@ from radarmap.kernels.phd_kernels import (
     cap_keep,
     cluster_moments,
     f64,
+    greedy_heads,
     i32,
     i64,
     innovation,
@@ -246,9 +248,13 @@ def fused_step_kernel(
     barrier()
 
     # 5. merge-gate bit rows per (sorted position, word) (merge_rows_kernel), then the heads
-    # (merge_heads_kernel) by one lane
+    # (merge_heads_kernel) by one lane; one lane alone (the CPU) does both in one greedy pass
     n_words = (n + 63) // 64  # words past the last candidate stay unread
-    if ok:
+    if ok and lanes == 1:
+        n_heads[b] = greedy_heads(
+            sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members, heads
+        )
+    elif ok:
         for t in range(lane, n * n_words, lanes):
             a = t // n_words
             w = t % n_words
@@ -256,7 +262,7 @@ def fused_step_kernel(
                 sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold
             )
     barrier()
-    if ok and lane == 0:
+    if ok and lanes > 1 and lane == 0:
         n_heads[b] = pick_heads(members, base, n, n_words, heads)
     barrier()
 

@@ -756,6 +756,44 @@ def pick_heads(
     return h
 
 
+@wp.func
+def greedy_heads(
+    sorted_cand: wp.array(dtype=i32),
+    base: int,
+    n: int,
+    n_words: int,
+    cm: wp.array(dtype=vec2d),
+    cP_inv: wp.array(dtype=mat22d),
+    ctype: wp.array(dtype=i32),
+    merge_threshold: f64,
+    rows: wp.array2d(dtype=wp.uint64),
+    heads: wp.array(dtype=i32),
+) -> int:
+    """:func:`merge_row_word` and :func:`pick_heads` in one pass, for one thread: the same
+    heads and member rows, but the merge gate is evaluated only between a head and the later
+    candidates not yet absorbed (O(heads x n) instead of O(n^2) gate tests)."""
+    absorbed = MergeWords()
+    h = int(0)
+    for a in range(n):
+        if not bit_set(absorbed[a // 64], a):
+            heads[base + h] = a
+            h = h + 1
+            head = sorted_cand[base + a]
+            mj = cm[head]
+            tj = ctype[head]
+            for w in range(n_words):
+                bits = wp.uint64(0)
+                for c in range(wp.max(64 * w, a + 1), wp.min(64 * w + 64, n)):
+                    if not bit_set(absorbed[w], c):
+                        ii = sorted_cand[base + c]
+                        if ctype[ii] == tj:
+                            if merge_distance2(cm[ii] - mj, cP_inv[ii]) <= merge_threshold:
+                                bits = bits | (ONE << wp.uint64(c - 64 * w))
+                rows[base + a, w] = bits
+                absorbed[w] = absorbed[w] | bits
+    return h
+
+
 @wp.kernel
 def merge_heads_kernel(
     cand_off: wp.array(dtype=i32),
