@@ -63,6 +63,7 @@ CAND_SLOT = wp.constant(64 * MERGE_WORDS)  # candidates per UE (the parallel mer
 _GATE_WORDS = 2
 GATE_WORDS = wp.constant(_GATE_WORDS)  # 64-bit gate words per component
 MAX_DETECTIONS = wp.constant(64 * _GATE_WORDS)  # per UE: one gate bit per detection
+GATE_SCREEN_MARGIN = wp.constant(wp.float64(1.0 + 1e-6))  # see stage 1
 BLOCK_DIM_CUDA = 32  # lanes per UE on CUDA: best of 32-256 on an H100 without tiles (dc87a5b)
 
 
@@ -154,18 +155,25 @@ def fused_step_kernel(
         for i in range(lane, J, lanes):
             k = c0 + i
             m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
-            h, _S, Si, _K, _P_post, ln = update_terms(m, P, now, noise)
+            h, S, Si, _K, _P_post, ln = update_terms(m, P, now, noise)
             w_pred[k] = survival * weights[k]
             h_pred[k] = h
             S_inv[k] = Si
             log_norm[k] = ln
+            # d2 >= nu_r^2 / S_rr (the range marginal), so a pair with nu_r^2 above this bound
+            # is outside the gate without its wrapped azimuth; the margin keeps every pair
+            # whose computed d2 could round to <= T_G
+            range_bound = gate_threshold * S[0, 0] * GATE_SCREEN_MARGIN
             n_gated = int(0)
             for w in range(GATE_WORDS):
                 bits = wp.uint64(0)
                 for j in range(64 * w, wp.min(64 * w + 64, M)):
-                    if mahalanobis2(innovation(detections[d0 + j], h), Si) <= gate_threshold:
-                        bits = bits | (ONE << wp.uint64(j - 64 * w))
-                        n_gated = n_gated + 1
+                    z = detections[d0 + j]
+                    dr = z[0] - h[0]
+                    if dr * dr <= range_bound:
+                        if mahalanobis2(innovation(z, h), Si) <= gate_threshold:
+                            bits = bits | (ONE << wp.uint64(j - 64 * w))
+                            n_gated = n_gated + 1
                 gate_bits[k, w] = bits
             gate_count[k] = n_gated
     barrier()
