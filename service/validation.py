@@ -92,7 +92,7 @@ def _check_detections(z: np.ndarray, path: str) -> None:
     # fast screen: a finite sum means every entry is finite (NaN and inf propagate; an
     # overflowing sum of finite values only takes the exact path below)
     with np.errstate(over="ignore", invalid="ignore"):
-        total = z.sum()
+        total = np.add.reduce(z, axis=None)  # z.sum() without its Python wrapper (~1 us)
     if math.isfinite(total) and z[:, 0].min() > 0.0:
         return
     ok = z[:, 0] > 0.0
