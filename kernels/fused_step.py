@@ -267,7 +267,7 @@ def fused_step_kernel(
             a = t // n_words
             w = t % n_words
             members[base + a, w] = merge_row_word(
-                sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold
+                sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, wp.uint64(0)
             )
     barrier()
     if ok and lanes > 1 and lane == 0:

@@ -683,19 +683,22 @@ def merge_row_word(
     cP_inv: wp.array(dtype=mat22d),
     ctype: wp.array(dtype=i32),
     merge_threshold: f64,
+    skip: wp.uint64,
 ) -> wp.uint64:
     """Word w of sorted candidate a's merge row: bit c - 64 w for each later c < n of a's
-    type with (m_c - m_a)^T P_c^-1 (m_c - m_a) <= U (sorted positions from ``base``)."""
+    type with (m_c - m_a)^T P_c^-1 (m_c - m_a) <= U (sorted positions from ``base``); the
+    candidates whose bit is set in ``skip`` are not tested (their bits stay 0)."""
     head = sorted_cand[base + a]
     mj = cm[head]
     tj = ctype[head]
     lo = 64 * w
     bits = wp.uint64(0)
     for c in range(wp.max(lo, a + 1), wp.min(lo + 64, n)):
-        ii = sorted_cand[base + c]
-        if ctype[ii] == tj:
-            if merge_distance2(cm[ii] - mj, cP_inv[ii]) <= merge_threshold:
-                bits = bits | (ONE << wp.uint64(c - lo))
+        if not bit_set(skip, c):
+            ii = sorted_cand[base + c]
+            if ctype[ii] == tj:
+                if merge_distance2(cm[ii] - mj, cP_inv[ii]) <= merge_threshold:
+                    bits = bits | (ONE << wp.uint64(c - lo))
     return bits
 
 
@@ -725,7 +728,9 @@ def merge_rows_kernel(
     n = kept[b]
     if a >= n or n > MERGE_LIMIT:
         return
-    rows[k, w] = merge_row_word(sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold)
+    rows[k, w] = merge_row_word(
+        sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, wp.uint64(0)
+    )
 
 
 MergeWords = wp.types.vector(length=MERGE_WORDS, dtype=wp.uint64)  # one merge row, in registers
@@ -778,17 +783,10 @@ def greedy_heads(
         if not bit_set(absorbed[a // 64], a):
             heads[base + h] = a
             h = h + 1
-            head = sorted_cand[base + a]
-            mj = cm[head]
-            tj = ctype[head]
             for w in range(n_words):
-                bits = wp.uint64(0)
-                for c in range(wp.max(64 * w, a + 1), wp.min(64 * w + 64, n)):
-                    if not bit_set(absorbed[w], c):
-                        ii = sorted_cand[base + c]
-                        if ctype[ii] == tj:
-                            if merge_distance2(cm[ii] - mj, cP_inv[ii]) <= merge_threshold:
-                                bits = bits | (ONE << wp.uint64(c - 64 * w))
+                bits = merge_row_word(
+                    sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, absorbed[w]
+                )
                 rows[base + a, w] = bits
                 absorbed[w] = absorbed[w] | bits
     return h
