@@ -299,27 +299,36 @@ def _start_services(stack: contextlib.ExitStack, ctx, cfgs: list, backend: str) 
     return [stack.enter_context(_PartitionProcess(ctx, c, backend)) for c in cfgs]
 
 
-def _check_partitions(args) -> None:
-    if args.partitions < 1:
-        raise SystemExit("--partitions: at least 1")
+def _service_config(args, k: int, **transport) -> ServiceConfig:
+    """Partition k's service: the bench's backend and step-loop flags, plus the transport's
+    own settings (``transport``)."""
+    return ServiceConfig(
+        grpc_address="127.0.0.1:0",
+        device_patterns=partition_patterns(k, args.partitions),
+        backend=_service_backend(args.backend),
+        log_level="WARNING",
+        batch_linger_ms=args.linger_ms,
+        batch_min_devices=args.min_devices,
+        step_threads=args.step_threads,
+        pipeline_steps=args.pipeline,
+        **transport,
+    )
+
+
+def _partition_cpu_percent(reports: list[dict]) -> list[float]:
+    """Each service process's CPU over its wall time, in %."""
+    return [round(100 * r["cpu_s"] / r["wall_s"], 1) for r in reports]
 
 
 def bench_zenoh(args) -> dict:
-    _check_partitions(args)
     endpoints = [f"tcp/127.0.0.1:{free_port()}" for _ in range(args.partitions)]
     cfgs = [
-        ServiceConfig(
-            grpc_address="127.0.0.1:0",
+        _service_config(
+            args,
+            k,
             zenoh_listen=[endpoint],
-            device_patterns=partition_patterns(k, args.partitions),
-            backend=_service_backend(args.backend),
-            log_level="WARNING",
             zenoh_publish_maps=not args.no_maps,
             zenoh_map_interval_ms=args.map_interval_ms,
-            batch_linger_ms=args.linger_ms,
-            batch_min_devices=args.min_devices,
-            step_threads=args.step_threads,
-            pipeline_steps=args.pipeline,
         )
         for k, endpoint in enumerate(endpoints)
     ]
@@ -398,7 +407,7 @@ def bench_zenoh(args) -> dict:
         **latency_fields(lat),
         "service_wall_s": round(wall, 2),
         "service_cpu_percent": round(100 * sum(r["cpu_s"] for r in reports) / wall, 1),
-        "partition_cpu_percent": [round(100 * r["cpu_s"] / r["wall_s"], 1) for r in reports],
+        "partition_cpu_percent": _partition_cpu_percent(reports),
         "service_threads_cpu_percent": dict(sorted(threads.items(), key=lambda kv: -kv[1])),
         # the busiest partition's workers
         "step_worker_busy_percent": round(
@@ -480,20 +489,8 @@ def _grpc_load(targets, mode, concurrency, per_message, duration, devices, queue
 
 
 def bench_grpc(args) -> dict:
-    _check_partitions(args)
     cfgs = [
-        ServiceConfig(
-            grpc_address="127.0.0.1:0",
-            zenoh_mode="off",
-            device_patterns=partition_patterns(k, args.partitions),
-            log_level="WARNING",
-            backend=_service_backend(args.backend),
-            max_pending_per_device=10**9,
-            batch_linger_ms=args.linger_ms,
-            batch_min_devices=args.min_devices,
-            step_threads=args.step_threads,
-            pipeline_steps=args.pipeline,
-        )
+        _service_config(args, k, zenoh_mode="off", max_pending_per_device=10**9)
         for k in range(args.partitions)
     ]
     ctx = mp.get_context("spawn")
@@ -529,7 +526,7 @@ def bench_grpc(args) -> dict:
         "accepted": accepted,
         "batches_per_s": accepted / load["wall_s"],
         "applied_at_end": sum(r["applied"] for r in reports),
-        "partition_cpu_percent": [round(100 * r["cpu_s"] / r["wall_s"], 1) for r in reports],
+        "partition_cpu_percent": _partition_cpu_percent(reports),
     }
 
 
@@ -581,6 +578,8 @@ def main() -> int:
     p.add_argument("--concurrency", type=int, default=64)
     p.add_argument("--per-message", type=int, default=64)
     args = p.parse_args()
+    if args.partitions < 1:
+        p.error("--partitions: at least 1")
     result = bench_zenoh(args) if args.mode == "zenoh" else bench_grpc(args)
     print(json.dumps(result, indent=2))
     return 0
