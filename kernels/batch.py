@@ -32,8 +32,11 @@ from radarmap.kernels.runtime import default_device, init_warp
 
 
 def _up(x: np.ndarray, dtype: type, device: str) -> wp.array:
-    """A device copy of a host array."""
-    return wp.array(np.ascontiguousarray(x), dtype=dtype, device=device)
+    """A host array on the device: a copy on CUDA; on the CPU device an alias of ``x`` when it
+    is contiguous (a Warp copy costs ~3x an alias there). Safe because the kernels never
+    write an array that the host passed in: inputs are read, and the per-UE state a kernel
+    updates (UE position, birth ids, steps) is uploaded from arrays made for the upload."""
+    return wp.array(np.ascontiguousarray(x), dtype=dtype, device=device, copy=False)
 
 
 def _empty(n: int, dtype: type, device: str) -> wp.array:
@@ -95,13 +98,13 @@ class Mixtures:
         """Upload host mixtures, one per UE."""
         counts = np.array([len(p) for p in parts], dtype=np.int64)
         offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
-        flat = GaussianMixture.concatenate(list(parts))
+        flat = GaussianMixture.concatenate(list(parts))  # new arrays: the states stay apart
         return cls(
-            _up(flat.weights.astype(np.float64), wp.float64, device),
-            _up(flat.means.reshape(-1, 2).astype(np.float64), wp.vec2d, device),
-            _up(flat.covs.reshape(-1, 2, 2).astype(np.float64), wp.mat22d, device),
+            _up(flat.weights.astype(np.float64, copy=False), wp.float64, device),
+            _up(flat.means.reshape(-1, 2).astype(np.float64, copy=False), wp.vec2d, device),
+            _up(flat.covs.reshape(-1, 2, 2).astype(np.float64, copy=False), wp.mat22d, device),
             _up(flat.types.astype(np.int32), wp.int32, device),
-            _up(flat.birth_ids.astype(np.int64), wp.int64, device),
+            _up(flat.birth_ids.astype(np.int64, copy=False), wp.int64, device),
             _up(offsets, wp.int32, device),
         )
 
@@ -965,23 +968,26 @@ class WarpBatchStepper:
         )
         out = batch.step(ue_xy, det_off, flat_dets)
         flat, off = batch.mixtures.to_host()
-        n_post = out.posterior_count.numpy()
+        # Python ints for the per-UE slicing (cheaper than numpy scalars)
+        bounds, n_post = off.tolist(), out.posterior_count.numpy().tolist()
+        det_bounds = det_off.tolist()
         gated = out.gated.numpy().astype(bool)
         results = []
         for b, state in enumerate(states):
-            mixture = flat.select(slice(off[b], off[b + 1]))
-            n_births = len(mixture) - int(n_post[b])
+            lo, hi, split = bounds[b], bounds[b + 1], bounds[b] + n_post[b]
+            u = ue_xy[b]  # a row of batch_inputs' own copy, shared by the state and result
+            mixture = flat.select(slice(lo, hi))
             results.append(
                 StepResult(
                     state.steps,
-                    ue_xy[b].copy(),
-                    mixture.select(slice(0, int(n_post[b]))),
-                    mixture.select(slice(int(n_post[b]), None)),
-                    gated[det_off[b] : det_off[b + 1]],
+                    u,
+                    flat.select(slice(lo, split)),
+                    flat.select(slice(split, hi)),
+                    gated[det_bounds[b] : det_bounds[b + 1]],
                 )
             )
             state.mixture = mixture
-            state.ue_xy = ue_xy[b].copy()
-            state.next_birth_id += n_births // 2
+            state.ue_xy = u
+            state.next_birth_id += (hi - split) // 2
             state.steps += 1
         return results

@@ -26,9 +26,12 @@ from radarmap.filter.models import wrap_angle
 from radarmap.landmark import LandmarkType
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class LandmarkEstimates:
-    """The per-step estimates: one row per (birth id, type) present in the posterior."""
+    """The per-step estimates: one row per (birth id, type) present in the posterior.
+
+    Not modified once made (not ``frozen``: a service makes two per device and step, and a
+    frozen dataclass's ``__init__`` costs ~3x as much)."""
 
     step: int
     ue_xy: np.ndarray  # (2,)
@@ -126,18 +129,22 @@ class LandmarkTable:
 
     def split(self) -> list[LandmarkEstimates]:
         """One :class:`LandmarkEstimates` per UE (copies: a view would pin the whole table)."""
-        bounds = self.bounds
+        bounds = self.bounds.tolist()  # Python ints: slicing with them is cheaper
+        ue_xy = self.ue_xy.copy()  # (B, 2): each UE's row is a view of this private copy
+        ids, types, xy, covs, weights = self.birth_ids, self.types, self.xy, self.covs, self.weights
         return [
             LandmarkEstimates(
-                step=int(k),
-                ue_xy=self.ue_xy[b].copy(),
-                birth_ids=self.birth_ids[lo:hi].copy(),
-                types=self.types[lo:hi].copy(),
-                xy=self.xy[lo:hi].copy(),
-                covs=self.covs[lo:hi].copy(),
-                weights=self.weights[lo:hi].copy(),
+                k,
+                ue_xy[b],
+                ids[lo:hi].copy(),
+                types[lo:hi].copy(),
+                xy[lo:hi].copy(),
+                covs[lo:hi].copy(),
+                weights[lo:hi].copy(),
             )
-            for b, (k, lo, hi) in enumerate(zip(self.steps, bounds[:-1], bounds[1:], strict=True))
+            for b, (k, lo, hi) in enumerate(
+                zip(self.steps.tolist(), bounds[:-1], bounds[1:], strict=True)
+            )
         ]
 
 
@@ -168,11 +175,24 @@ def extract_landmark_table(
     birth_ids = np.concatenate([p.birth_ids for p in posteriors] + [np.zeros(0, np.int64)])
     types = np.concatenate([p.types for p in posteriors] + [np.zeros(0, np.int8)])
     key = birth_ids * 2 + types
-    order = np.lexsort((-weights, key, owner))
-    sorted_key, sorted_owner = key[order], owner[order]
-    new_group = np.r_[True, (sorted_key[1:] != sorted_key[:-1]) | (np.diff(sorted_owner) != 0)]
-    first = np.flatnonzero(new_group[: len(order)])
-    heads = order[first]
+    span = int(key.max(initial=0)) + 1
+    if span * max(len(posteriors), 1) >= 2**62:
+        raise ValueError("extract_landmark_table: birth ids too large for one key space")
+    # one stable sort by (UE, birth id, type) groups the rows; a group's head is its heaviest
+    # row, the first in input order on ties
+    group_key = owner * span + key
+    order = np.argsort(group_key, kind="stable")
+    sorted_key = group_key[order]
+    new_group = np.r_[True, sorted_key[1:] != sorted_key[:-1]][: len(order)]
+    first = np.flatnonzero(new_group)
+    sorted_weights = weights[order]
+    if len(first):
+        group = np.cumsum(new_group) - 1
+        top = np.flatnonzero(sorted_weights == np.maximum.reduceat(sorted_weights, first)[group])
+        heads = order[top[np.r_[True, group[top[1:]] != group[top[:-1]]]]]
+        summed = np.add.reduceat(sorted_weights, first)
+    else:
+        heads, summed = np.zeros(0, dtype=np.intp), np.zeros(0)
     means = np.concatenate([p.means.reshape(-1, 2) for p in posteriors] + [np.zeros((0, 2))])
     covs = np.concatenate([p.covs.reshape(-1, 2, 2) for p in posteriors] + [np.zeros((0, 2, 2))])
     return LandmarkTable(
@@ -183,7 +203,7 @@ def extract_landmark_table(
         types=types[heads].astype(np.int8, copy=False),
         xy=means[heads],
         covs=covs[heads],
-        weights=np.add.reduceat(weights[order], first) if len(first) else np.zeros(0),
+        weights=summed,
     )
 
 
@@ -461,7 +481,14 @@ class OnlineMap:
         # (map, birth id) as one sortable key; live keys are sorted (maps in order, ids sorted)
         row_key = row_owner * span + birth_ids
         live_key = np.repeat(np.arange(n_maps), live_counts) * span + live
-        births, first, inverse = np.unique(row_key, return_index=True, return_inverse=True)
+        keys = row_key * len(LandmarkType) + table.types
+        if (keys[1:] > keys[:-1]).all():  # extraction order: rows sorted by (map, birth, type)
+            new = np.r_[True, row_key[1:] != row_key[:-1]][: len(row_key)]
+            first = np.flatnonzero(new)
+            births, inverse, order = row_key[first], np.cumsum(new) - 1, None
+        else:  # any other order (e.g. a selection in another order): sort
+            births, first, inverse = np.unique(row_key, return_index=True, return_inverse=True)
+            order = np.argsort(keys, kind="stable")
         samples = np.zeros(len(births), dtype=np.int64)
         type_weight = np.zeros((len(births), len(LandmarkType)))
         reference = np.full(len(births), np.nan)  # first bearing, NaN before the first sample
@@ -493,19 +520,19 @@ class OnlineMap:
 
         best = _chosen_types(type_weight, high - low, config)
         wanted = births * len(LandmarkType) + best
-        keys = row_key * len(LandmarkType) + types
-        order = np.argsort(keys, kind="stable")
         shown = present & (samples >= config.min_track_samples)
         if len(keys):
-            pos = np.minimum(np.searchsorted(keys[order], wanted), len(keys) - 1)
-            shown &= keys[order][pos] == wanted
-            rows = order[pos[shown]]  # births are sorted by map: rows are grouped by map
+            sorted_keys = keys if order is None else keys[order]
+            pos = np.minimum(np.searchsorted(sorted_keys, wanted), len(keys) - 1)
+            shown &= sorted_keys[pos] == wanted
+            # births are sorted by map: rows are grouped by map
+            rows = pos[shown] if order is None else order[pos[shown]]
         else:
             rows = np.zeros(0, dtype=np.intp)
-        birth_bounds = np.searchsorted(births // span, np.arange(n_maps + 1))
-        for i, m in enumerate(maps):
-            lo, hi = birth_bounds[i], birth_bounds[i + 1]
-            m._births = births[lo:hi] - i * span
+        birth_bounds = np.searchsorted(births // span, np.arange(n_maps + 1)).tolist()
+        ids = births - np.repeat(np.arange(n_maps) * span, np.diff(birth_bounds))
+        for m, lo, hi in zip(maps, birth_bounds[:-1], birth_bounds[1:], strict=True):
+            m._births = ids[lo:hi].copy()
             m._samples, m._type_weight = samples[lo:hi].copy(), type_weight[lo:hi].copy()
             m._reference, m._low = reference[lo:hi].copy(), low[lo:hi].copy()
             m._high = high[lo:hi].copy()

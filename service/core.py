@@ -101,7 +101,7 @@ def make_stepper_factory(backend: str) -> Callable[[PhdConfig], object]:
     raise ValueError(f"backend: unknown {backend!r}")
 
 
-@dataclass
+@dataclass(slots=True)
 class MapSnapshot:
     """The online map of a device after its latest step (immutable once published)."""
 

@@ -89,11 +89,10 @@ def _detections_array(dets, path: str) -> np.ndarray:
 
 def _check_detections(z: np.ndarray, path: str) -> None:
     """Vectorised checks of (M, 2) detections: finite, range > 0 (the first bad one named)."""
-    # fast screen: a finite sum means every entry is finite (NaN and inf propagate; an
-    # overflowing sum of finite values only takes the exact path below)
-    with np.errstate(over="ignore", invalid="ignore"):
-        total = np.add.reduce(z, axis=None)  # z.sum() without its Python wrapper (~1 us)
-    if math.isfinite(total) and z[:, 0].min() > 0.0:
+    # fast screen: the largest magnitude is finite only when every entry is (max propagates
+    # NaN; abs and max cannot overflow, so no errstate is needed); ufunc.reduce is min()/max()
+    # without their Python wrappers
+    if math.isfinite(np.maximum.reduce(np.abs(z), axis=None)) and np.minimum.reduce(z[:, 0]) > 0:
         return
     ok = z[:, 0] > 0.0
     finite = np.isfinite(z)
@@ -101,8 +100,6 @@ def _check_detections(z: np.ndarray, path: str) -> None:
         i, j = np.argwhere(~finite)[0]
         name = "range_m" if j == 0 else "azimuth_rad"
         raise ValidationError(f"{path}.detections[{i}].{name}", "must be a finite number")
-    if ok.all():  # finite values whose sum overflowed: valid
-        return
     i = int(np.flatnonzero(~ok)[0])
     raise ValidationError(f"{path}.detections[{i}].range_m", "must be > 0")
 

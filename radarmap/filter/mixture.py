@@ -5,7 +5,7 @@ from dataclasses import dataclass
 import numpy as np
 
 
-@dataclass
+@dataclass(slots=True)
 class GaussianMixture:
     """v(x) = sum_i w_i N(x; m_i, P_i), one row per component, with lineage.
 

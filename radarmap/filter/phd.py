@@ -33,9 +33,9 @@ class FilterState:
     steps: int = 0
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class StepResult:
-    """What one filter step produced.
+    """What one filter step produced (not modified once made).
 
     ``posterior`` is the reduced posterior PHD at this step (the map estimate); ``births`` are
     the components born from this step's ungated detections, which join the state after it.
