@@ -53,6 +53,11 @@ class LandmarkEstimates:
             self.weights[rows],
         )
 
+    def row(self) -> "LandmarkRow":
+        """The estimates as a :data:`LandmarkRow` (``LandmarkEstimates(*row)`` is the inverse)."""
+        return (self.step, self.ue_xy, self.birth_ids, self.types, self.xy, self.covs,
+                self.weights)  # fmt: skip
+
     def to_dict(self) -> dict:
         """JSON-ready form."""
         return {
@@ -72,6 +77,14 @@ class LandmarkEstimates:
                 )
             ],
         }
+
+
+LandmarkRow = tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""A :class:`LandmarkEstimates` as an exact tuple of its fields in order (``row[0]`` is the
+step). What a long-running service keeps per step and device: CPython's garbage collector
+untracks a tuple of arrays and ints, while each dataclass instance stays tracked, so a
+history of 1 000 devices x 2 000 steps as instances would add ~0.2 s to every full
+collection (a pause of the whole process)."""
 
 
 @dataclass(frozen=True)
@@ -129,11 +142,15 @@ class LandmarkTable:
 
     def split(self) -> list[LandmarkEstimates]:
         """One :class:`LandmarkEstimates` per UE (copies: a view would pin the whole table)."""
+        return [LandmarkEstimates(*row) for row in self.split_rows()]
+
+    def split_rows(self) -> list[LandmarkRow]:
+        """:meth:`split` as :data:`LandmarkRow` tuples."""
         bounds = self.bounds.tolist()  # Python ints: slicing with them is cheaper
         ue_xy = self.ue_xy.copy()  # (B, 2): each UE's row is a view of this private copy
         ids, types, xy, covs, weights = self.birth_ids, self.types, self.xy, self.covs, self.weights
         return [
-            LandmarkEstimates(
+            (
                 k,
                 ue_xy[b],
                 ids[lo:hi].copy(),

@@ -41,7 +41,13 @@ import numpy as np
 from radarmap.filter import FilterState, NumpyBatchStepper, PhdConfig
 from radarmap.filter.config import preset_config
 from radarmap.landmark import LandmarkType
-from radarmap.mapping import LandmarkEstimates, OnlineMap, extract_landmark_table, postprocess
+from radarmap.mapping import (
+    LandmarkEstimates,
+    LandmarkRow,
+    OnlineMap,
+    extract_landmark_table,
+    postprocess,
+)
 from radarmap.service.config import ServiceConfig
 from radarmap.service.partition import DevicePartition
 from radarmap.service.validation import ValidBatch, config_key, phd_config_to_proto
@@ -127,7 +133,8 @@ class Device:
         self.auto_created = auto
         self.created_ns = time.time_ns()
         self.filter = FilterState()
-        self.history: deque[LandmarkEstimates] = deque(maxlen=history_steps)
+        # LandmarkRow tuples, not LandmarkEstimates: the garbage collector skips them
+        self.history: deque[LandmarkRow] = deque(maxlen=history_steps)
         self.online = OnlineMap(config)
         self.lock = threading.Lock()
         self.snapshot = MapSnapshot()
@@ -145,23 +152,22 @@ class Device:
         self._full_cache: tuple[int, types_pb2.DeviceMap] | None = None
 
     # -- worker thread -------------------------------------------------------------------
-    def record(
-        self, kept: LandmarkEstimates, shown: LandmarkEstimates, batch: ValidBatch, now_ns: int
-    ) -> None:
+    def record(self, kept: LandmarkRow, shown: LandmarkRow, batch: ValidBatch, now_ns: int) -> None:
         """Fold one step's landmarks into the history (``kept``: the rows of births present at
         this step, the only ones the post-processing reads; about half of all rows under
         clutter) and the snapshot (``shown``: the rows the online map shows)."""
+        _, ue_xy, birth_ids, types, xy, covs, weights = shown
         snap = MapSnapshot(
             steps=self.filter.steps,
             last_seq=batch.seq,
             last_batch_ns=batch.timestamp_ns,
             updated_ns=now_ns,
-            ue_xy=shown.ue_xy,
-            types=shown.types,
-            xy=shown.xy,
-            covs=shown.covs,
-            weights=shown.weights,
-            birth_ids=shown.birth_ids,
+            ue_xy=ue_xy,
+            types=types,
+            xy=xy,
+            covs=covs,
+            weights=weights,
+            birth_ids=birth_ids,
         )
         with self.lock:
             self.history.append(kept)
@@ -173,7 +179,7 @@ class Device:
         full = view != types_pb2.MAP_VIEW_ONLINE
         with self.lock:
             snap = self.snapshot
-            history = list(self.history) if full else []
+            history = [LandmarkEstimates(*row) for row in self.history] if full else []
         if full and self._full_cache is not None and self._full_cache[0] == snap.steps:
             return self._full_cache[1]
         out = snapshot_proto(self.device_id, snap)
@@ -235,8 +241,8 @@ def record_steps(
         [r.posterior for r in results],
     )
     present, shown = OnlineMap.update_table([d.online for d, _ in items], table)
-    kept = table.select(present).split()
-    views = table.select(shown).split()
+    kept = table.select(present).split_rows()
+    views = table.select(shown).split_rows()
     updated = []
     for (device, batch), k, v in zip(items, kept, views, strict=True):
         device.record(k, v, batch, now_ns)

@@ -94,7 +94,7 @@ import numpy as np
 from google.protobuf.message import DecodeError
 
 from radarmap.filter import FilterState, GaussianMixture, PhdConfig
-from radarmap.mapping import LandmarkEstimates, OnlineMap
+from radarmap.mapping import LandmarkRow, OnlineMap
 from radarmap.service.core import MapSnapshot
 from radarmap_client.v1 import types_pb2
 
@@ -169,7 +169,7 @@ class DeviceSnapshot:
     config: PhdConfig
     last_seq: int
     filter: FilterState
-    history: list[LandmarkEstimates]
+    history: list[LandmarkRow]  # row[0]: the step
     online: OnlineMap
     map: MapSnapshot
     recent_seqs: list[int] = field(default_factory=list)
@@ -240,34 +240,35 @@ def _concat(parts: list[np.ndarray], empty_shape: tuple[int, ...], dtype: Any) -
     return np.concatenate(parts) if parts else np.zeros(empty_shape, dtype=dtype)
 
 
-def _history_arrays(h: list[LandmarkEstimates]) -> dict[str, np.ndarray]:
+def _history_arrays(h: list[LandmarkRow]) -> dict[str, np.ndarray]:
+    steps, ue, ids, types, xy, covs, weights = zip(*h, strict=True) if h else ((),) * 7
     return {
-        "h_step": np.array([e.step for e in h], dtype=np.int64),
-        "h_ue": np.array([e.ue_xy for e in h], dtype=np.float64).reshape(-1, 2),
-        "h_count": np.array([len(e.birth_ids) for e in h], dtype=np.int64),
-        "h_birth": _concat([e.birth_ids for e in h], (0,), np.int64),
-        "h_types": _concat([e.types for e in h], (0,), np.int8),
-        "h_xy": _concat([e.xy for e in h], (0, 2), np.float64),
-        "h_covs": _concat([e.covs for e in h], (0, 2, 2), np.float64),
-        "h_weights": _concat([e.weights for e in h], (0,), np.float64),
+        "h_step": np.array(steps, dtype=np.int64),
+        "h_ue": np.array(ue, dtype=np.float64).reshape(-1, 2),
+        "h_count": np.array([len(b) for b in ids], dtype=np.int64),
+        "h_birth": _concat(list(ids), (0,), np.int64),
+        "h_types": _concat(list(types), (0,), np.int8),
+        "h_xy": _concat(list(xy), (0, 2), np.float64),
+        "h_covs": _concat(list(covs), (0, 2, 2), np.float64),
+        "h_weights": _concat(list(weights), (0,), np.float64),
     }
 
 
-def _history_from_arrays(a: dict[str, np.ndarray]) -> list[LandmarkEstimates]:
+def _history_from_arrays(a: dict[str, np.ndarray]) -> list[LandmarkRow]:
     history = []
     counts = a["h_count"].tolist()
     ends = np.cumsum(a["h_count"]).tolist()
     for k, (step, end) in enumerate(zip(a["h_step"].tolist(), ends, strict=True)):
         lo = end - counts[k]
         history.append(
-            LandmarkEstimates(
-                step=step,
-                ue_xy=a["h_ue"][k],
-                birth_ids=a["h_birth"][lo:end],
-                types=a["h_types"][lo:end],
-                xy=a["h_xy"][lo:end],
-                covs=a["h_covs"][lo:end],
-                weights=a["h_weights"][lo:end],
+            (
+                step,
+                a["h_ue"][k],
+                a["h_birth"][lo:end],
+                a["h_types"][lo:end],
+                a["h_xy"][lo:end],
+                a["h_covs"][lo:end],
+                a["h_weights"][lo:end],
             )
         )
     return history
@@ -293,12 +294,12 @@ def _unframed(magic: bytes, data: bytes, what: str) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
-def encode_history(history: list[LandmarkEstimates]) -> bytes:
+def encode_history(history: list[LandmarkRow]) -> bytes:
     """A history chunk file's bytes: magic, CRC32, ``.npz`` of the rows' arrays."""
     return _framed(HISTORY_MAGIC, _history_arrays(history))
 
 
-def decode_history(data: bytes) -> list[LandmarkEstimates]:
+def decode_history(data: bytes) -> list[LandmarkRow]:
     """The rows of :func:`encode_history`; ValueError when the bytes are not a chunk."""
     return _history_from_arrays(_unframed(HISTORY_MAGIC, data, "history chunk"))
 
@@ -354,7 +355,7 @@ def encode_snapshot(snap: DeviceSnapshot) -> bytes:
         "rejected": snap.rejected,
         "map": map_meta,
         "history_chunks": [list(c) for c in snap.history_chunks],
-        "history_span": [e.step for e in snap.history[:1] + snap.history[-1:]],
+        "history_span": [row[0] for row in snap.history[:1] + snap.history[-1:]],
     }
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     return _framed(SNAPSHOT_MAGIC, arrays)
@@ -530,13 +531,13 @@ def _attach_history(folder: str, snap: DeviceSnapshot, problems: list[str]) -> N
     if snap.history_span is None:
         return
     first, last = snap.history_span
-    rows: list[LandmarkEstimates] = []
+    rows: list[LandmarkRow] = []
     readable = []
     for name, lo, hi in snap.history_chunks:
         path = os.path.join(folder, name)
         try:
             with open(path, "rb") as fh:
-                rows.extend(e for e in decode_history(fh.read()) if first <= e.step <= last)
+                rows.extend(r for r in decode_history(fh.read()) if first <= r[0] <= last)
             readable.append((name, lo, hi))
         except (ValueError, KeyError, OSError) as exc:
             problems.append(
@@ -1046,15 +1047,15 @@ class StateStore:
         ``MAX_HISTORY_CHUNKS``, of the whole history); the chunks the snapshot names."""
         if not snap.history:
             return []
-        first = snap.history[0].step
+        first = snap.history[0][0]  # LandmarkRow: row[0] is the step
         kept = [c for c in on_disk if c[2] >= first]
         newest = on_disk[-1][2] if on_disk else None
-        rows = [e for e in snap.history if newest is None or e.step > newest]
+        rows = [r for r in snap.history if newest is None or r[0] > newest]
         if not rows:
             return kept
         if len(kept) >= MAX_HISTORY_CHUNKS:
             rows, kept = snap.history, []
-        lo, hi = rows[0].step, rows[-1].step
+        lo, hi = rows[0][0], rows[-1][0]
         name = history_chunk_name(snap.device_id, snap.created_ns, lo, hi)
         folder = os.path.join(self.state_dir, "snapshots")
         _atomic_write(

@@ -210,10 +210,12 @@ def assert_same_device(a: Device, b: Device) -> None:
         assert x.dtype == y.dtype, name
         np.testing.assert_array_equal(x, y, err_msg=name)
     assert len(a.history) == len(b.history)
-    for ea, eb in zip(a.history, b.history, strict=True):
-        assert ea.step == eb.step
-        for name in ("ue_xy", "birth_ids", "types", "xy", "covs", "weights"):
-            np.testing.assert_array_equal(getattr(ea, name), getattr(eb, name), err_msg=name)
+    for ra, rb in zip(a.history, b.history, strict=True):  # LandmarkRow tuples
+        assert type(ra) is type(rb) is tuple and ra[0] == rb[0]
+        for name, x, y in zip(("ue_xy", "birth_ids", "types", "xy", "covs", "weights"), ra[1:],
+                              rb[1:], strict=True):  # fmt: skip
+            assert x.dtype == y.dtype, name
+            np.testing.assert_array_equal(x, y, err_msg=name)
     oa, ob = a.online.to_arrays(), b.online.to_arrays()
     assert oa.keys() == ob.keys()
     for name, value in oa.items():
@@ -320,7 +322,7 @@ def test_snapshots_write_only_new_history_rows_as_chunks(tmp_path, scans):
     assert ranges == [(5, 11), (12, 29)]
     for name, (lo, hi) in zip(names, ranges, strict=True):  # zero-padded: sorted by step
         rows = durability.decode_history((tmp_path / "snapshots" / name).read_bytes())
-        assert [e.step for e in rows] == list(range(lo, hi + 1))  # each row written once
+        assert [r[0] for r in rows] == list(range(lo, hi + 1))  # each row written once
     store.close()
     device, rec = restored(tmp_path, 25)
     assert rec.problems == [] and rec.devices[0].snapshot.last_seq == 30
@@ -365,7 +367,7 @@ def test_a_corrupt_chunk_is_reported_and_its_rows_left_out(tmp_path, scans):
     (problem,) = rec.problems
     assert first in problem and "unreadable history chunk" in problem and "0..5" in problem
     assert (tmp_path / "snapshots" / (first + ".corrupt")).exists()
-    assert [e.step for e in device.history] == list(range(6, 20))
+    assert [r[0] for r in device.history] == list(range(6, 20))  # steps
     np.testing.assert_array_equal(device.filter.mixture.means, live.filter.mixture.means)
     assert device.snapshot.steps == live.snapshot.steps
 

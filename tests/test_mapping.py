@@ -201,3 +201,75 @@ def test_a_history_of_present_births_only_post_processes_to_the_same_map() -> No
     ]
     np.testing.assert_array_equal(a.walls, b.walls)
     np.testing.assert_array_equal(a.scatterers, b.scatterers)
+
+
+def test_extraction_equals_a_plain_python_grouping_ties_included() -> None:
+    """Per UE and (birth id, type), sorted by that key: the summed weight and the moments of
+    the heaviest component, the first in input order where weights tie."""
+    rng = np.random.default_rng(11)
+    mixtures = []
+    for n in (0, 9, 40, 1, 25):
+        rows = [(int(rng.integers(0, 8)), int(rng.integers(0, 2)),
+                 float(rng.choice([0.05, 0.1, 0.3])), *rng.normal(size=2))
+                for _ in range(n)]  # fmt: skip
+        mixtures.append(_mixture(rows))
+    ests = extract_landmarks_many(list(range(5)), rng.normal(size=(5, 2)), mixtures)
+    for mix, est in zip(mixtures, ests, strict=True):
+        groups: dict[tuple[int, int], list[int]] = {}
+        for i, (b, t) in enumerate(zip(mix.birth_ids.tolist(), mix.types.tolist(), strict=True)):
+            groups.setdefault((b, t), []).append(i)
+        keys = sorted(groups)
+        assert list(zip(est.birth_ids.tolist(), est.types.tolist(), strict=True)) == keys
+        for r, key in enumerate(keys):
+            members = groups[key]
+            head = max(members, key=lambda i: (mix.weights[i], -i))  # first of the heaviest
+            np.testing.assert_array_equal(est.xy[r], mix.means[head])
+            np.testing.assert_array_equal(est.covs[r], mix.covs[head])
+            assert np.isclose(est.weights[r], sum(mix.weights[i] for i in members), rtol=1e-12)
+
+
+def test_online_maps_take_the_same_births_in_any_order_within_a_ue() -> None:
+    """update_table's shortcut for extraction-ordered tables and its sorting path for any
+    other order (here: each UE's births in reverse, a birth's rows kept in order, since its
+    first row is its bearing reference) give the same counters and shown landmarks."""
+    rng = np.random.default_rng(12)
+    config = PhdConfig(min_track_samples=2)
+    sorted_maps = [OnlineMap(config) for _ in range(3)]
+    other_maps = [OnlineMap(config) for _ in range(3)]
+    for k in range(12):
+        mixtures = [
+            _mixture([(int(rng.integers(0, 5)), int(rng.integers(0, 2)), rng.uniform(0, 0.9),
+                       *rng.normal(size=2)) for _ in range(n)])
+            for n in (6, 0, 10)
+        ]  # fmt: skip
+        table = LandmarkTable.from_estimates(
+            extract_landmarks_many([k] * 3, rng.normal(size=(3, 2)), mixtures)
+        )
+        # rows sorted by (UE, -birth id, type): births reversed, types in order
+        order = np.lexsort((table.types, -table.birth_ids, table.owner))
+        assert len(table.owner) > 0 and not np.array_equal(order, np.arange(len(order)))
+        present_a, shown_a = OnlineMap.update_table(sorted_maps, table)
+        present_b, shown_b = OnlineMap.update_table(other_maps, table.select(order))
+        np.testing.assert_array_equal(present_a[order], present_b)
+        assert sorted(shown_a.tolist()) == sorted(order[shown_b].tolist())
+        for a, b in zip(sorted_maps, other_maps, strict=True):
+            for name, value in a.to_arrays().items():
+                np.testing.assert_array_equal(value, b.to_arrays()[name], err_msg=name)
+
+
+def test_split_rows_are_tuples_the_garbage_collector_untracks() -> None:
+    """The service's history keeps LandmarkRow tuples: equal to split()'s estimates, and
+    untracked by the cyclic garbage collector once it has seen them (so a long history adds
+    nothing to its full collections)."""
+    import gc
+
+    rng = np.random.default_rng(13)
+    mixtures = [_mixture([(i, i % 2, 0.5, *rng.normal(size=2)) for i in range(n)]) for n in (3, 5)]
+    table = LandmarkTable.from_estimates(extract_landmarks_many([1, 2], np.zeros((2, 2)), mixtures))
+    rows = table.split_rows()
+    gc.collect()
+    assert not any(gc.is_tracked(r) for r in rows)
+    for row, est in zip(rows, table.split(), strict=True):
+        assert type(row) is tuple and row[0] == est.step
+        for x, y in zip(row, est.row(), strict=True):
+            np.testing.assert_array_equal(x, y)

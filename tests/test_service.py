@@ -20,7 +20,7 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from loopback import free_port, wait_for
 
 from radarmap.filter import PhdConfig
-from radarmap.mapping import OnlineMap, postprocess
+from radarmap.mapping import LandmarkEstimates, OnlineMap, postprocess
 from radarmap.measurement import SingleBounceModel, simulate_scans
 from radarmap.scenario import load_scenario
 from radarmap.service.config import ServiceConfig
@@ -634,7 +634,8 @@ def test_parallel_step_chunks_equal_stepping_each_device_alone(scans):
         assert sc.birth_ids.tolist() == sa.birth_ids.tolist()
         assert sc.types.tolist() == sa.types.tolist()
         np.testing.assert_allclose(sc.xy, sa.xy, rtol=1e-9, atol=1e-12)
-        for ec, ea in zip(dc.history, da.history, strict=True):
+        for rc, ra in zip(dc.history, da.history, strict=True):
+            ec, ea = LandmarkEstimates(*rc), LandmarkEstimates(*ra)
             assert ec.birth_ids.tolist() == ea.birth_ids.tolist()
             np.testing.assert_allclose(ec.weights, ea.weights, rtol=1e-9)
         oc, oa = dc.online.to_arrays(), da.online.to_arrays()
@@ -700,7 +701,7 @@ def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(scans, pi
         assert device.filter.steps == n_steps
         np.testing.assert_allclose(device.filter.mixture.means, alone.filter.mixture.means)
         assert device.snapshot.birth_ids.tolist() == alone.snapshot.birth_ids.tolist()
-        assert [e.step for e in device.history] == [e.step for e in alone.history]
+        assert [r[0] for r in device.history] == [r[0] for r in alone.history]  # steps
 
 
 def test_a_failing_stepper_fails_its_batches_and_the_loop_goes_on(scans):
