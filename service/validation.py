@@ -141,6 +141,8 @@ _RECORD = np.dtype(
     [("tag", "u1"), ("len", "u1"), ("t_r", "u1"), ("r", "<f8"), ("t_az", "u1"), ("az", "<f8")]
 )
 _RECORD_START = b"\x2a\x12\x09"
+_RANGE_AT = _RECORD.fields["r"][1]  # byte offsets in a record: 3 and 12
+_AZIMUTH_AFTER_RANGE = _RECORD.fields["az"][1] - _RANGE_AT
 
 
 def parse_and_validate(
@@ -168,7 +170,6 @@ def parse_and_validate(
             and payload[start + 2 :: step] == b"\x09" * n
             and payload[start + 11 :: step] == b"\x11" * n
         ):
-            rec = np.frombuffer(payload, dtype=_RECORD, count=n, offset=start)
             head = types_pb2.DetectionBatch()
             try:
                 head.ParseFromString(payload[:start])
@@ -181,9 +182,11 @@ def parse_and_validate(
                     raise ValidationError(
                         f"{path}.detections", f"at most {max_detections} detections, got {n}"
                     )
-                z = np.empty((n, 2))
-                z[:, 0] = rec["r"]
-                z[:, 1] = rec["az"]
+                # (M, 2) [range, azimuth] read straight from the records (one strided,
+                # unaligned view of the payload, copied)
+                z = np.ndarray(
+                    (n, 2), "<f8", payload, start + _RANGE_AT, (step, _AZIMUTH_AFTER_RANGE)
+                ).copy()
                 _check_detections(z, path)
                 return ValidBatch(head.device_id, int(head.seq), ue_xy, z, timestamp_ns)
     raw = types_pb2.DetectionBatch()
