@@ -831,6 +831,8 @@ class DeviceMixtureBatch:
             c.prune_threshold, c.merge_threshold, J_max, c.birth_weight, cand_slot,
             *per(n_comp, ("w_pred", wp.float64), ("h_pred", wp.vec2d), ("S_inv", wp.mat22d),
                  ("log_norm", wp.float64)),
+            *per(n_comp if self.block_dim == 1 else 1, ("pred_mean", wp.vec2d),
+                 ("pred_cov", wp.mat22d), ("gain", wp.mat22d), ("post_cov", wp.mat22d)),
             scratch.get("gate_bits", n_comp, wp.uint64, F.GATE_WORDS),
             scratch.get("gate_count", n_comp, wp.int32),
             scratch.get("denom", n_det, wp.float64),

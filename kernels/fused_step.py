@@ -101,6 +101,12 @@ def fused_step_kernel(
     h_pred: wp.array(dtype=vec2d),
     S_inv: wp.array(dtype=mat22d),
     log_norm: wp.array(dtype=f64),
+    # one lane only (stage 3 reads them back there, several lanes recompute them): the
+    # predicted moments, Kalman gain and posterior covariance
+    pred_mean: wp.array(dtype=vec2d),
+    pred_cov: wp.array(dtype=mat22d),
+    gain: wp.array(dtype=mat22d),
+    post_cov: wp.array(dtype=mat22d),
     gate_bits: wp.array2d(dtype=wp.uint64),
     gate_count: wp.array(dtype=i32),
     # per-detection scratch (det_off layout)
@@ -155,11 +161,16 @@ def fused_step_kernel(
         for i in range(lane, J, lanes):
             k = c0 + i
             m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
-            h, S, Si, _K, _P_post, ln = update_terms(m, P, now, noise)
+            h, S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
             w_pred[k] = survival * weights[k]
             h_pred[k] = h
             S_inv[k] = Si
             log_norm[k] = ln
+            if lanes == 1:
+                pred_mean[k] = m
+                pred_cov[k] = P
+                gain[k] = Kg
+                post_cov[k] = P_post
             # d2 >= nu_r^2 / S_rr (the range marginal), so a pair with nu_r^2 above this bound
             # is outside the gate without its wrapped azimuth; the margin keeps every pair
             # whose computed d2 could round to <= T_G
@@ -188,8 +199,30 @@ def fused_step_kernel(
         if not ok:
             status[0] = 1
 
-    # 2. per detection: lambda_c + sum_i P_D w_i q_ij over the gated i (detection_norm_kernel)
-    if ok:
+    # 2. per detection: lambda_c + sum_i P_D w_i q_ij over the gated i (detection_norm_kernel);
+    # one lane (the CPU) walks the gate bits component-major instead, each word read once and
+    # only the gated pairs visited, adding to each detection's sum in the same order of i
+    if ok and lanes == 1:
+        for j in range(M):
+            denom[d0 + j] = f64(0.0)
+            det_gated[d0 + j] = 0
+        for i in range(J):
+            k = c0 + i
+            if gate_count[k] == 0:
+                continue
+            for w in range(GATE_WORDS):
+                bits = gate_bits[k, w]
+                if bits == wp.uint64(0):
+                    continue
+                for j in range(64 * w, wp.min(64 * w + 64, M)):
+                    if bit_set(bits, j):
+                        d2 = mahalanobis2(innovation(detections[d0 + j], h_pred[k]), S_inv[k])
+                        q = wp.exp(log_norm[k] - f64(0.5) * d2)
+                        denom[d0 + j] = denom[d0 + j] + detection_probability * w_pred[k] * q
+                        det_gated[d0 + j] = 1
+        for j in range(M):
+            denom[d0 + j] = clutter + denom[d0 + j]
+    elif ok:
         for j in range(lane, M, lanes):
             z = detections[d0 + j]
             s = f64(0.0)
@@ -205,11 +238,27 @@ def fused_step_kernel(
     barrier()
 
     # 3. per component: the missed copy, then the gated pairs' posteriors (missed_kernel,
-    # detected_kernel); the terms are recomputed rather than stored
+    # detected_kernel); several lanes recompute the terms rather than store them (one lane reads
+    # stage 1's back: no memory traffic to save there). A component's first pair
+    # row is J + the gated pairs of the components before it: a running sum for one lane, a
+    # sum per component for several (so in the stages below: cap rows, birth ranks)
     if ok:
+        pairs_before = int(0)
         for i in range(lane, J, lanes):
             k = c0 + i
-            m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
+            first_pair = pairs_before
+            if lanes == 1:
+                pairs_before = pairs_before + gate_count[k]
+            else:
+                for e in range(i):
+                    first_pair = first_pair + gate_count[c0 + e]
+            m = vec2d()
+            P = mat22d()
+            if lanes == 1:
+                m = pred_mean[k]
+                P = pred_cov[k]
+            else:
+                m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
             wi = w_pred[k]
             pos = base + i
             cw[pos] = (f64(1.0) - detection_probability) * wi
@@ -220,10 +269,17 @@ def fused_step_kernel(
             cbid[pos] = birth_ids[k]
             if gate_count[k] == 0:
                 continue
-            h, _S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
-            pos = base + J
-            for e in range(i):
-                pos = pos + gate_count[c0 + e]
+            h = h_pred[k]
+            Si = S_inv[k]
+            ln = log_norm[k]
+            Kg = mat22d()
+            P_post = mat22d()
+            if lanes == 1:
+                Kg = gain[k]
+                P_post = post_cov[k]
+            else:
+                h, _S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
+            pos = base + J + first_pair
             P_post_inv = inverse22(P_post)
             for j in range(M):
                 if bit_set(gate_bits[k, j // 64], j):
@@ -299,11 +355,15 @@ def fused_step_kernel(
     barrier()
     post = wp.min(nh, max_components)
     if ok:  # cap_write_kernel
+        kept_before = int(0)
         for hc in range(lane, nh, lanes):
             if keep[base + hc] != 0:
-                dst = slot
-                for e in range(hc):
-                    dst = dst + keep[base + e]
+                dst = slot + kept_before
+                if lanes == 1:
+                    kept_before = kept_before + 1
+                else:
+                    for e in range(hc):
+                        dst = dst + keep[base + e]
                 first = sorted_cand[base + heads[base + hc]]
                 ow[dst] = sw[base + hc]
                 om[dst] = sm[base + hc]
@@ -317,12 +377,16 @@ def fused_step_kernel(
             if det_gated[d0 + j] == 0:
                 n_birth = n_birth + 1
         bid0 = next_birth_id[b]
+        births_before = int(0)
         for j in range(lane, M, lanes):
             if det_gated[d0 + j] == 0:
-                rank = int(0)
-                for e in range(j):
-                    if det_gated[d0 + e] == 0:
-                        rank = rank + 1
+                rank = births_before
+                if lanes == 1:
+                    births_before = births_before + 1
+                else:
+                    for e in range(j):
+                        if det_gated[d0 + e] == 0:
+                            rank = rank + 1
                 m, P = birth_component(detections[d0 + j], now, noise)
                 for blk in range(2):
                     dst_b = slot + post + blk * n_birth + rank
