@@ -833,6 +833,8 @@ class DeviceMixtureBatch:
                  ("log_norm", wp.float64)),
             *per(n_comp if self.block_dim == 1 else 1, ("pred_mean", wp.vec2d),
                  ("pred_cov", wp.mat22d), ("gain", wp.mat22d), ("post_cov", wp.mat22d)),
+            *per(n_det if self.block_dim == 1 else 1, ("range_sorted", wp.float64),
+                 ("range_order", wp.int32)),
             scratch.get("gate_bits", n_comp, wp.uint64, F.GATE_WORDS),
             scratch.get("gate_count", n_comp, wp.int32),
             scratch.get("denom", n_det, wp.float64),

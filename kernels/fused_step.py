@@ -107,6 +107,9 @@ def fused_step_kernel(
     pred_cov: wp.array(dtype=mat22d),
     gain: wp.array(dtype=mat22d),
     post_cov: wp.array(dtype=mat22d),
+    # one lane only, per-detection (det_off layout): the ranges sorted, and their detections
+    range_sorted: wp.array(dtype=f64),
+    range_order: wp.array(dtype=i32),
     gate_bits: wp.array2d(dtype=wp.uint64),
     gate_count: wp.array(dtype=i32),
     # per-detection scratch (det_off layout)
@@ -156,7 +159,22 @@ def fused_step_kernel(
     slot = b * max_components + 2 * d0  # phd_kernels.slot_kernel
     fits = M <= MAX_DETECTIONS
 
-    # 1. per component: prediction, update terms and gate bits (phd_kernels.pair_kernel)
+    # 1. per component: prediction, update terms and gate bits (phd_kernels.pair_kernel).
+    # One lane sorts the detections by range first (stable insertion sort, M <= 128) and
+    # tests, per component, only those in a window around its predicted range that holds
+    # every detection the range screen below can pass (~5 of 30 in the service's load)
+    if fits and lanes == 1:
+        for j in range(M):
+            r = detections[d0 + j][0]
+            t = int(j)
+            while t > 0:
+                if range_sorted[d0 + t - 1] <= r:
+                    break
+                range_sorted[d0 + t] = range_sorted[d0 + t - 1]
+                range_order[d0 + t] = range_order[d0 + t - 1]
+                t = t - 1
+            range_sorted[d0 + t] = r
+            range_order[d0 + t] = j
     if fits:
         for i in range(lane, J, lanes):
             k = c0 + i
@@ -176,16 +194,45 @@ def fused_step_kernel(
             # whose computed d2 could round to <= T_G
             range_bound = gate_threshold * S[0, 0] * GATE_SCREEN_MARGIN
             n_gated = int(0)
-            for w in range(GATE_WORDS):
-                bits = wp.uint64(0)
-                for j in range(64 * w, wp.min(64 * w + 64, M)):
+            if lanes == 1:
+                for w in range(GATE_WORDS):
+                    gate_bits[k, w] = wp.uint64(0)
+                # the window is wider than the screen by far more than rounding can move
+                # |dr| or h_r -+ half: the screen itself still decides, as below
+                half = wp.sqrt(range_bound) * f64(1.000001) + wp.abs(h[0]) * f64(1e-12)
+                lo = int(0)
+                hi = int(M)
+                while lo < hi:  # the first sorted range >= h_r - half
+                    mid = (lo + hi) // 2
+                    if range_sorted[d0 + mid] < h[0] - half:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                t = lo
+                while t < M:
+                    if range_sorted[d0 + t] > h[0] + half:
+                        break
+                    j = range_order[d0 + t]
                     z = detections[d0 + j]
                     dr = z[0] - h[0]
                     if dr * dr <= range_bound:
                         if mahalanobis2(innovation(z, h), Si) <= gate_threshold:
-                            bits = bits | (ONE << wp.uint64(j - 64 * w))
+                            gate_bits[k, j // 64] = gate_bits[k, j // 64] | (
+                                ONE << wp.uint64(j % 64)
+                            )
                             n_gated = n_gated + 1
-                gate_bits[k, w] = bits
+                    t = t + 1
+            else:
+                for w in range(GATE_WORDS):
+                    bits = wp.uint64(0)
+                    for j in range(64 * w, wp.min(64 * w + 64, M)):
+                        z = detections[d0 + j]
+                        dr = z[0] - h[0]
+                        if dr * dr <= range_bound:
+                            if mahalanobis2(innovation(z, h), Si) <= gate_threshold:
+                                bits = bits | (ONE << wp.uint64(j - 64 * w))
+                                n_gated = n_gated + 1
+                    gate_bits[k, w] = bits
             gate_count[k] = n_gated
     barrier()
 
