@@ -53,11 +53,6 @@ class LandmarkEstimates:
             self.weights[rows],
         )
 
-    def row(self) -> "LandmarkRow":
-        """The estimates as a :data:`LandmarkRow` (``LandmarkEstimates(*row)`` is the inverse)."""
-        return (self.step, self.ue_xy, self.birth_ids, self.types, self.xy, self.covs,
-                self.weights)  # fmt: skip
-
     def to_dict(self) -> dict:
         """JSON-ready form."""
         return {

@@ -271,5 +271,6 @@ def test_split_rows_are_tuples_the_garbage_collector_untracks() -> None:
     assert not any(gc.is_tracked(r) for r in rows)
     for row, est in zip(rows, table.split(), strict=True):
         assert type(row) is tuple and row[0] == est.step
-        for x, y in zip(row, est.row(), strict=True):
+        fields = (est.ue_xy, est.birth_ids, est.types, est.xy, est.covs, est.weights)
+        for x, y in zip(row[1:], fields, strict=True):
             np.testing.assert_array_equal(x, y)
