@@ -71,6 +71,25 @@ BLOCK_DIM_CUDA = 32  # lanes per UE on CUDA: best of 32-256 on an H100 without t
 def barrier(): ...
 
 
+@wp.func
+def in_gate(z: vec2d, h: vec2d, S_inv: mat22d, range_bound: f64, gate_threshold: f64) -> bool:
+    """Whether detection z falls in the gate of the component with predicted measurement h:
+    the range screen (``range_bound``, stage 1), then d2 <= T_G."""
+    dr = z[0] - h[0]
+    if dr * dr <= range_bound:
+        return mahalanobis2(innovation(z, h), S_inv) <= gate_threshold
+    return False
+
+
+@wp.func
+def detected_mass(
+    z: vec2d, h: vec2d, S_inv: mat22d, log_norm: f64, w: f64, detection_probability: f64
+) -> f64:
+    """P_D w q(z) of one gated pair, a term of the detection's denominator (stage 2)."""
+    d2 = mahalanobis2(innovation(z, h), S_inv)
+    return detection_probability * w * wp.exp(log_norm - f64(0.5) * d2)
+
+
 @wp.kernel
 def fused_step_kernel(
     comp_off: wp.array(dtype=i32),
@@ -213,25 +232,17 @@ def fused_step_kernel(
                     if range_sorted[d0 + t] > h[0] + half:
                         break
                     j = range_order[d0 + t]
-                    z = detections[d0 + j]
-                    dr = z[0] - h[0]
-                    if dr * dr <= range_bound:
-                        if mahalanobis2(innovation(z, h), Si) <= gate_threshold:
-                            gate_bits[k, j // 64] = gate_bits[k, j // 64] | (
-                                ONE << wp.uint64(j % 64)
-                            )
-                            n_gated = n_gated + 1
+                    if in_gate(detections[d0 + j], h, Si, range_bound, gate_threshold):
+                        gate_bits[k, j // 64] = gate_bits[k, j // 64] | (ONE << wp.uint64(j % 64))
+                        n_gated = n_gated + 1
                     t = t + 1
             else:
                 for w in range(GATE_WORDS):
                     bits = wp.uint64(0)
                     for j in range(64 * w, wp.min(64 * w + 64, M)):
-                        z = detections[d0 + j]
-                        dr = z[0] - h[0]
-                        if dr * dr <= range_bound:
-                            if mahalanobis2(innovation(z, h), Si) <= gate_threshold:
-                                bits = bits | (ONE << wp.uint64(j - 64 * w))
-                                n_gated = n_gated + 1
+                        if in_gate(detections[d0 + j], h, Si, range_bound, gate_threshold):
+                            bits = bits | (ONE << wp.uint64(j - 64 * w))
+                            n_gated = n_gated + 1
                     gate_bits[k, w] = bits
             gate_count[k] = n_gated
     barrier()
@@ -263,9 +274,10 @@ def fused_step_kernel(
                     continue
                 for j in range(64 * w, wp.min(64 * w + 64, M)):
                     if bit_set(bits, j):
-                        d2 = mahalanobis2(innovation(detections[d0 + j], h_pred[k]), S_inv[k])
-                        q = wp.exp(log_norm[k] - f64(0.5) * d2)
-                        denom[d0 + j] = denom[d0 + j] + detection_probability * w_pred[k] * q
+                        denom[d0 + j] = denom[d0 + j] + detected_mass(
+                            detections[d0 + j], h_pred[k], S_inv[k], log_norm[k], w_pred[k],
+                            detection_probability,
+                        )  # fmt: skip
                         det_gated[d0 + j] = 1
         for j in range(M):
             denom[d0 + j] = clutter + denom[d0 + j]
@@ -277,8 +289,9 @@ def fused_step_kernel(
             for i in range(J):
                 k = c0 + i
                 if bit_set(gate_bits[k, j // 64], j):
-                    d2 = mahalanobis2(innovation(z, h_pred[k]), S_inv[k])
-                    s = s + detection_probability * w_pred[k] * wp.exp(log_norm[k] - f64(0.5) * d2)
+                    s = s + detected_mass(
+                        z, h_pred[k], S_inv[k], log_norm[k], w_pred[k], detection_probability
+                    )
                     g = 1
             denom[d0 + j] = clutter + s
             det_gated[d0 + j] = g
