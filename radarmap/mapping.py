@@ -174,6 +174,11 @@ def extract_landmarks_many(
     return extract_landmark_table(steps, ue_xy, posteriors).split()
 
 
+def _run_starts(sorted_keys: np.ndarray) -> np.ndarray:
+    """The mask of the first row of each run of equal keys (``sorted_keys`` grouped)."""
+    return np.r_[True, sorted_keys[1:] != sorted_keys[:-1]][: len(sorted_keys)]
+
+
 def extract_landmark_table(
     steps: Sequence[int], ue_xy: np.ndarray, posteriors: Sequence[GaussianMixture]
 ) -> LandmarkTable:
@@ -195,13 +200,13 @@ def extract_landmark_table(
     group_key = owner * span + key
     order = np.argsort(group_key, kind="stable")
     sorted_key = group_key[order]
-    new_group = np.r_[True, sorted_key[1:] != sorted_key[:-1]][: len(order)]
+    new_group = _run_starts(sorted_key)
     first = np.flatnonzero(new_group)
     sorted_weights = weights[order]
     if len(first):
         group = np.cumsum(new_group) - 1
         top = np.flatnonzero(sorted_weights == np.maximum.reduceat(sorted_weights, first)[group])
-        heads = order[top[np.r_[True, group[top[1:]] != group[top[:-1]]]]]
+        heads = order[top[_run_starts(group[top])]]
         summed = np.add.reduceat(sorted_weights, first)
     else:
         heads, summed = np.zeros(0, dtype=np.intp), np.zeros(0)
@@ -495,7 +500,7 @@ class OnlineMap:
         live_key = np.repeat(np.arange(n_maps), live_counts) * span + live
         keys = row_key * len(LandmarkType) + table.types
         if (keys[1:] > keys[:-1]).all():  # extraction order: rows sorted by (map, birth, type)
-            new = np.r_[True, row_key[1:] != row_key[:-1]][: len(row_key)]
+            new = _run_starts(row_key)
             first = np.flatnonzero(new)
             births, inverse, order = row_key[first], np.cumsum(new) - 1, None
         else:  # any other order (e.g. a selection in another order): sort
