@@ -477,12 +477,14 @@ def _grpc_load(targets, mode, concurrency, per_message, duration, devices, queue
             await stub.StreamBatches(gen())
 
         worker = unary_worker if mode == "grpc-unary" else stream_worker
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         await asyncio.gather(*(worker(w) for w in range(concurrency)))
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
         for ch in (ch for chs in channels for ch in chs):
             await ch.close()
-        queue.put({"sent": count, "wall_s": wall})
+        queue.put(
+            {"sent": count, "wall_s": wall, "generator_cpu_percent": round(100 * cpu / wall, 1)}
+        )
         return count
 
     asyncio.run(main())
@@ -526,7 +528,9 @@ def bench_grpc(args) -> dict:
         "accepted": accepted,
         "batches_per_s": accepted / load["wall_s"],
         "applied_at_end": sum(r["applied"] for r in reports),
+        "stepper_calls": sum(r["stepper_calls"] for r in reports),
         "partition_cpu_percent": _partition_cpu_percent(reports),
+        "service_threads_cpu_percent": reports[0]["threads_cpu_percent"],
     }
 
 
