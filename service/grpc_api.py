@@ -7,6 +7,7 @@ import asyncio
 import logging
 
 import grpc
+from google.protobuf.message import DecodeError
 
 from radarmap.service.core import (
     DeviceExists,
@@ -23,6 +24,7 @@ from radarmap.service.durability import DurabilityError
 from radarmap.service.validation import (
     ValidationError,
     check_device_id,
+    parse_and_validate,
     phd_config_from_proto,
     validate_batch,
 )
@@ -31,6 +33,8 @@ from radarmap_client.v1 import mapping_service_pb2_grpc as pb_grpc
 from radarmap_client.v1 import types_pb2
 
 log = logging.getLogger("radarmap.service.grpc")
+
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["MappingService"].full_name
 
 _CODES: dict[type, grpc.StatusCode] = {
     ValidationError: grpc.StatusCode.INVALID_ARGUMENT,
@@ -73,12 +77,24 @@ class MappingServicer(pb_grpc.MappingServiceServicer):
             await self._fail(context, exc)
         return pb.CreateDeviceResponse(device=device.info_proto(), created=created)
 
-    async def PushBatch(self, request, context):
+    async def _allow(
+        self, context: grpc.aio.ServicerContext, method: str, device_id: str | None
+    ) -> None:
+        """Per-device authorisation of a request (none here; SecureMappingServicer's checks
+        the caller's token)."""
+
+    async def PushBatch(self, request: bytes, context):
+        """``request`` is the PushBatchRequest's bytes (:func:`add_mapping_service`): the batch
+        is validated straight from them as on Zenoh (:func:`parse_and_validate`) and logged as
+        it came, which spares a decode into messages and a re-serialisation per call."""
         try:
-            batch = validate_batch(request.batch, "batch", self.core.config.max_detections)
-            result = self.core.accept(
-                batch, want_future=request.wait_for_step, raw=request.batch.SerializeToString
-            )
+            try:
+                raw, wait_for_step = split_push_request(request)
+                batch = parse_and_validate(raw, "batch", self.core.config.max_detections)
+            except DecodeError as exc:
+                raise ValidationError("batch", f"not a serialized DetectionBatch ({exc})") from None
+            await self._allow(context, "PushBatch", batch.device_id)
+            result = self.core.accept(batch, want_future=wait_for_step, raw=raw)
             await self.core.wait_durable(result.ticket)  # acknowledge only what is kept
             applied = False
             if result.future is not None:
@@ -190,3 +206,76 @@ class MappingServicer(pb_grpc.MappingServiceServicer):
 
     async def GetServiceStats(self, request, context):
         return pb.GetServiceStatsResponse(stats=self.core.stats_proto())
+
+
+def split_push_request(data: bytes) -> tuple[bytes, bool]:
+    """The serialized DetectionBatch and ``wait_for_step`` of a serialized PushBatchRequest.
+
+    Fast path: serializers write ``batch`` (field 1: tag 0x0a, a varint length, the bytes)
+    and then, when set, ``wait_for_step`` (field 2: tag 0x10 and one byte); the batch is then
+    a slice of the request. Any other layout (unknown fields, field 1 twice, which protobuf
+    merges, a truncated length) is parsed in full. Raises DecodeError.
+    """
+    if data[:1] == b"\x0a":
+        length, pos = 0, 1
+        for shift in range(0, 35, 7):  # a length fits a 5-byte varint
+            if pos >= len(data):
+                break
+            byte = data[pos]
+            pos += 1
+            length |= (byte & 0x7F) << shift
+            if byte < 0x80:
+                end = pos + length
+                tail = data[end:]
+                if end <= len(data) and tail in (b"", b"\x10\x00", b"\x10\x01"):
+                    return data[pos:end], tail == b"\x10\x01"
+                break
+    request = pb.PushBatchRequest.FromString(data)
+    return request.batch.SerializeToString(), request.wait_for_step
+
+
+def method_handlers(servicer: MappingServicer) -> dict[str, grpc.RpcMethodHandler]:
+    """The MappingService's method table: ``mapping_service_pb2_grpc``'s, except that
+    PushBatch has no request deserializer (its handler takes the request's bytes)."""
+    unary_unary = grpc.unary_unary_rpc_method_handler
+    return {
+        "CreateDevice": unary_unary(
+            servicer.CreateDevice,
+            pb.CreateDeviceRequest.FromString,
+            pb.CreateDeviceResponse.SerializeToString,
+        ),
+        "PushBatch": unary_unary(servicer.PushBatch, None, pb.PushBatchResponse.SerializeToString),
+        "StreamBatches": grpc.stream_unary_rpc_method_handler(
+            servicer.StreamBatches,
+            pb.StreamBatchesRequest.FromString,
+            pb.StreamBatchesResponse.SerializeToString,
+        ),
+        "GetMap": unary_unary(
+            servicer.GetMap, pb.GetMapRequest.FromString, pb.GetMapResponse.SerializeToString
+        ),
+        "WatchMap": grpc.unary_stream_rpc_method_handler(
+            servicer.WatchMap, pb.WatchMapRequest.FromString, pb.WatchMapResponse.SerializeToString
+        ),
+        "ListDevices": unary_unary(
+            servicer.ListDevices,
+            pb.ListDevicesRequest.FromString,
+            pb.ListDevicesResponse.SerializeToString,
+        ),
+        "DeleteDevice": unary_unary(
+            servicer.DeleteDevice,
+            pb.DeleteDeviceRequest.FromString,
+            pb.DeleteDeviceResponse.SerializeToString,
+        ),
+        "GetServiceStats": unary_unary(
+            servicer.GetServiceStats,
+            pb.GetServiceStatsRequest.FromString,
+            pb.GetServiceStatsResponse.SerializeToString,
+        ),
+    }
+
+
+def add_mapping_service(servicer: MappingServicer, server: grpc.aio.Server) -> None:
+    """Serve ``servicer`` on ``server`` (:func:`method_handlers`)."""
+    handlers = method_handlers(servicer)
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
+    server.add_registered_method_handlers(SERVICE_NAME, handlers)

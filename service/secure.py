@@ -27,7 +27,8 @@ from radarmap.service.grpc_api import MappingServicer
 
 
 class SecureMappingServicer(MappingServicer):
-    """MappingServicer that authorises each request (and each streamed batch)."""
+    """MappingServicer that authorises each request (and each streamed batch; PushBatch's
+    batch once it is decoded, in the plain servicer's handler)."""
 
     def __init__(self, core: MappingCore, authorizer: Authorizer) -> None:
         super().__init__(core)
@@ -45,10 +46,6 @@ class SecureMappingServicer(MappingServicer):
     async def CreateDevice(self, request, context):
         await self._allow(context, "CreateDevice", request.device_id)
         return await super().CreateDevice(request, context)
-
-    async def PushBatch(self, request, context):
-        await self._allow(context, "PushBatch", request.batch.device_id)
-        return await super().PushBatch(request, context)
 
     async def StreamBatches(self, request_iterator, context):
         async def checked() -> AsyncIterator:

@@ -47,15 +47,13 @@ from radarmap.service.durability import (
     capture_device,
     restore_device,
 )
+from radarmap.service.grpc_api import SERVICE_NAME, add_mapping_service
 from radarmap.service.logs import setup_logging
 from radarmap.service.secure import add_port, servicer_and_interceptors
 from radarmap.service.validation import ValidationError, validate_batch
-from radarmap_client.v1 import mapping_service_pb2 as pb
-from radarmap_client.v1 import mapping_service_pb2_grpc as pb_grpc
 
 log = logging.getLogger("radarmap.service")
 
-SERVICE_NAME = pb.DESCRIPTOR.services_by_name["MappingService"].full_name
 SNAPSHOT_SLICE_DEVICES = 64  # devices captured per step-worker job (a step waits for one)
 SNAPSHOT_TICKS = 30
 """Rounds per snapshot interval: each round snapshots 1/SNAPSHOT_TICKS of the devices (those
@@ -105,7 +103,7 @@ class Service:
                 ("grpc.max_receive_message_length", 16 * 1024 * 1024),
             ],
         )
-        pb_grpc.add_MappingServiceServicer_to_server(servicer, server)
+        add_mapping_service(servicer, server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         for name in ("", SERVICE_NAME):
             await self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)

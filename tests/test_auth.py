@@ -25,6 +25,7 @@ from radarmap.service.auth import (
 )
 from radarmap.service.config import ServiceConfig
 from radarmap.service.core import MappingCore
+from radarmap.service.grpc_api import add_mapping_service
 from radarmap.service.secure import add_port, servicer_and_interceptors
 from radarmap_client import make_batch
 from radarmap_client.v1 import mapping_service_pb2 as pb
@@ -87,7 +88,7 @@ class Server:
         self.core.start()
         servicer, interceptors = servicer_and_interceptors(self.core, authorizer)
         self.server = grpc.aio.server(interceptors=interceptors)
-        pb_grpc.add_MappingServiceServicer_to_server(servicer, self.server)
+        add_mapping_service(servicer, self.server)
         health_pb2_grpc.add_HealthServicer_to_server(health.aio.HealthServicer(), self.server)
         auth_on = authorizer is not None and authorizer.enabled
         port = add_port(self.server, "127.0.0.1:0", credentials, auth_on)

@@ -28,6 +28,7 @@ from radarmap.service.server import ServiceThread
 from radarmap.simulate import run_filter
 from radarmap_client import RadarmapClient, UePublisher, make_batch
 from radarmap_client.publisher import zenoh_config
+from radarmap_client.v1 import mapping_service_pb2 as pb
 from radarmap_client.v1 import types_pb2
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -471,6 +472,85 @@ def test_zenoh_decode_fast_path_names_the_bad_field(mutate, message):
     assert message in str(info.value)
     with pytest.raises(ValidationError):
         parse_and_validate(msg.SerializeToString(), max_detections=2)
+
+
+@pytest.mark.parametrize(
+    "request_bytes",
+    [
+        lambda b: pb.PushBatchRequest(batch=b).SerializeToString(),  # fast path
+        lambda b: pb.PushBatchRequest(batch=b, wait_for_step=True).SerializeToString(),
+        lambda b: (
+            pb.PushBatchRequest(wait_for_step=True).SerializeToString()
+            + b"\x0a"
+            + _varint(b.ByteSize())
+            + b.SerializeToString()
+        ),  # field order reversed: full parse
+        # field 1 twice: protobuf merges the two batches (the second's detections appended)
+        lambda b: 2 * pb.PushBatchRequest(batch=b).SerializeToString(),
+        lambda b: pb.PushBatchRequest(batch=b).SerializeToString() + b"\x18\x07",  # unknown
+    ],
+)
+def test_push_request_split_equals_the_full_parse(request_bytes):
+    from radarmap.service.grpc_api import split_push_request
+
+    data = request_bytes(_payload())
+    want = pb.PushBatchRequest.FromString(data)
+    raw, wait = split_push_request(data)
+    assert wait == want.wait_for_step
+    assert types_pb2.DetectionBatch.FromString(raw) == want.batch
+
+
+def _varint(n: int) -> bytes:
+    out = b""
+    while n >= 0x80:
+        out, n = out + bytes([n & 0x7F | 0x80]), n >> 7
+    return out + bytes([n])
+
+
+def test_push_request_split_refuses_truncated_bytes():
+    from google.protobuf.message import DecodeError
+
+    from radarmap.service.grpc_api import split_push_request
+
+    data = pb.PushBatchRequest(batch=_payload()).SerializeToString()
+    for cut in (data[:1], data[:2], data[:-1], b"\x0a\xff\xff\xff\xff\xff"):
+        with pytest.raises(DecodeError):
+            split_push_request(cut)
+
+
+def test_method_table_serves_every_rpc_of_the_proto(service):
+    from radarmap.service.grpc_api import MappingServicer, method_handlers
+
+    methods = pb.DESCRIPTOR.services_by_name["MappingService"].methods
+    table = method_handlers(MappingServicer(service.core))
+    assert set(table) == {m.name for m in methods}
+    for m in methods:
+        handler = table[m.name]
+        assert (handler.request_streaming, handler.response_streaming) == (
+            m.client_streaming,
+            m.server_streaming,
+        )
+        if m.name != "PushBatch":  # the one taking its request's bytes
+            assert handler.request_deserializer.__self__.DESCRIPTOR is m.input_type
+
+
+def test_push_of_malformed_bytes_is_invalid_argument(service, client):
+    """PushBatch decodes its request itself: bytes that are no PushBatchRequest get
+    INVALID_ARGUMENT naming ``batch``, and the service goes on."""
+    with grpc.insecure_channel(service.target) as channel:
+        push = channel.unary_unary(
+            "/radarmap.v1.MappingService/PushBatch",
+            request_serializer=None,
+            response_deserializer=pb.PushBatchResponse.FromString,
+        )
+        good = pb.PushBatchRequest(batch=batch("raw-dev", 1)).SerializeToString()
+        for bad in (good[:-3], b"\x0a\x05\xff\xff", b"\xff" * 8):
+            with pytest.raises(grpc.RpcError) as info:
+                push(bad, timeout=10)
+            assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert "batch" in info.value.details()
+        assert push(good, timeout=10).seq == 1
+    assert client.push(batch("raw-dev", 2), wait_for_step=True).applied
 
 
 def test_latency_histogram_quantiles():
