@@ -279,6 +279,53 @@ class _PartitionProcess:
         return self._call("report")
 
 
+def _echo_main(conn) -> None:
+    """A plain grpc.aio server whose PushBatch answers at once (the reference of
+    ``--backend echo``: what grpc.aio itself costs per call on this host)."""
+    import grpc
+
+    from radarmap_client.v1 import mapping_service_pb2 as pb
+    from radarmap_client.v1 import mapping_service_pb2_grpc as pb_grpc
+
+    calls = 0
+
+    class Echo(pb_grpc.MappingServiceServicer):
+        async def PushBatch(self, request, context):  # noqa: N802
+            nonlocal calls
+            calls += 1
+            return pb.PushBatchResponse(device_id=request.batch.device_id, seq=request.batch.seq)
+
+    async def main() -> None:
+        server = grpc.aio.server()
+        pb_grpc.add_MappingServiceServicer_to_server(Echo(), server)
+        port = server.add_insecure_port("127.0.0.1:0")
+        await server.start()
+        conn.send(("ready", f"127.0.0.1:{port}"))
+        loop = asyncio.get_running_loop()
+        while (msg := await loop.run_in_executor(None, conn.recv)) != "stop":
+            if msg == "start":
+                cpu0, wall0, calls0 = time.process_time(), time.monotonic(), calls
+                conn.send(None)
+            else:
+                n = calls - calls0
+                conn.send(
+                    {"accepted": n, "applied": n, "stepper_calls": 0,
+                     "cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - wall0,
+                     "threads_cpu_percent": {}}
+                )  # fmt: skip
+        await server.stop(0)
+
+    asyncio.run(main())
+
+
+class _EchoProcess(_PartitionProcess):
+    """The echo server of ``--backend echo`` in its own process, reporting like a service."""
+
+    def __init__(self, ctx) -> None:
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_echo_main, args=(child,))
+
+
 def partition_patterns(k: int, partitions: int) -> list[str]:
     """Partition k of ``partitions``: one pattern (each pattern is a subscription with its own
     rx thread in the service), the ids of ``partitioned_id``; every id when there is one."""
@@ -497,7 +544,10 @@ def bench_grpc(args) -> dict:
     ]
     ctx = mp.get_context("spawn")
     with contextlib.ExitStack() as stack:
-        probes = _start_services(stack, ctx, cfgs, args.backend)
+        if args.backend == "echo":
+            probes = [stack.enter_context(_EchoProcess(ctx)) for _ in cfgs]
+        else:
+            probes = _start_services(stack, ctx, cfgs, args.backend)
         for probe in probes:
             probe.start()
         queue = ctx.Queue()
@@ -537,7 +587,13 @@ def bench_grpc(args) -> dict:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("mode", choices=["zenoh", "grpc-unary", "grpc-stream"])
-    p.add_argument("--backend", choices=["numpy", "vectorized", "warp", "null"], default="numpy")
+    p.add_argument(
+        "--backend",
+        choices=["numpy", "vectorized", "warp", "null", "echo"],
+        default="numpy",
+        help="null: the service without the filter; echo (grpc modes): a plain grpc.aio server "
+        "answering PushBatch at once instead of the service, the host's reference",
+    )
     p.add_argument("--devices", type=int, default=1000)
     p.add_argument("--rate", type=float, default=10.0)
     p.add_argument("--detections", type=int, default=30)
