@@ -80,19 +80,24 @@ class MappingServicer(pb_grpc.MappingServiceServicer):
     async def _allow(
         self, context: grpc.aio.ServicerContext, method: str, device_id: str | None
     ) -> None:
-        """Per-device authorisation of a request (none here; SecureMappingServicer's checks
-        the caller's token)."""
+        """Per-device authorisation of a request (none here; SecureMappingServicer checks the
+        caller's token)."""
 
-    async def PushBatch(self, request: bytes, context):
+    async def PushBatch(self, request: bytes | pb.PushBatchRequest, context):
         """``request`` is the PushBatchRequest's bytes (:func:`add_mapping_service`): the batch
         is validated straight from them as on Zenoh (:func:`parse_and_validate`) and logged as
-        it came, which spares a decode into messages and a re-serialisation per call."""
+        it came, which spares a decode into messages and a re-serialisation per call. (A
+        message, from the generated ``add_MappingServiceServicer_to_server``, is serialized.)"""
+        if not isinstance(request, bytes):
+            request = request.SerializeToString()
         try:
             try:
                 raw, wait_for_step = split_push_request(request)
                 batch = parse_and_validate(raw, "batch", self.core.config.max_detections)
             except DecodeError as exc:
-                raise ValidationError("batch", f"not a serialized DetectionBatch ({exc})") from None
+                raise ValidationError(
+                    "batch", f"not a PushBatchRequest holding a DetectionBatch ({exc})"
+                ) from None
             await self._allow(context, "PushBatch", batch.device_id)
             result = self.core.accept(batch, want_future=wait_for_step, raw=raw)
             await self.core.wait_durable(result.ticket)  # acknowledge only what is kept

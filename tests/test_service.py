@@ -534,6 +534,34 @@ def test_method_table_serves_every_rpc_of_the_proto(service):
             assert handler.request_deserializer.__self__.DESCRIPTOR is m.input_type
 
 
+def test_servicer_registered_by_the_generated_helper_takes_messages():
+    """MappingServicer.PushBatch also serves a server built with the generated
+    ``add_MappingServiceServicer_to_server`` (requests arrive as messages there)."""
+    import asyncio
+
+    from radarmap.service.core import MappingCore
+    from radarmap.service.grpc_api import MappingServicer
+    from radarmap_client.v1 import mapping_service_pb2_grpc as pb_grpc
+
+    async def main() -> pb.PushBatchResponse:
+        core = MappingCore(ServiceConfig(grpc_address="127.0.0.1:0", zenoh_mode="off").validate())
+        core.start()
+        server = grpc.aio.server()
+        pb_grpc.add_MappingServiceServicer_to_server(MappingServicer(core), server)
+        port = server.add_insecure_port("127.0.0.1:0")
+        await server.start()
+        try:
+            async with grpc.aio.insecure_channel(f"127.0.0.1:{port}") as channel:
+                request = pb.PushBatchRequest(batch=batch("gen-dev", 4), wait_for_step=True)
+                return await pb_grpc.MappingServiceStub(channel).PushBatch(request, timeout=10)
+        finally:
+            await server.stop(0)
+            await core.drain_and_stop()
+
+    response = asyncio.run(main())
+    assert (response.device_id, response.seq, response.applied) == ("gen-dev", 4, True)
+
+
 def test_push_of_malformed_bytes_is_invalid_argument(service, client):
     """PushBatch decodes its request itself: bytes that are no PushBatchRequest get
     INVALID_ARGUMENT naming ``batch``, and the service goes on."""
