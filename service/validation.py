@@ -141,6 +141,7 @@ _RECORD = np.dtype(
     [("tag", "u1"), ("len", "u1"), ("t_r", "u1"), ("r", "<f8"), ("t_az", "u1"), ("az", "<f8")]
 )
 _RECORD_START = b"\x2a\x12\x09"
+_AZIMUTH_TAG_AT = _RECORD.fields["t_az"][1]  # 11; the record starts with _RECORD_START
 _RANGE_AT = _RECORD.fields["r"][1]  # byte offsets in a record: 3 and 12
 _AZIMUTH_AFTER_RANGE = _RECORD.fields["az"][1] - _RANGE_AT
 
@@ -168,7 +169,7 @@ def parse_and_validate(
             payload[start::step] == b"\x2a" * n
             and payload[start + 1 :: step] == b"\x12" * n
             and payload[start + 2 :: step] == b"\x09" * n
-            and payload[start + 11 :: step] == b"\x11" * n
+            and payload[start + _AZIMUTH_TAG_AT :: step] == b"\x11" * n
         ):
             head = types_pb2.DetectionBatch()
             try:
