@@ -853,9 +853,9 @@ class DeviceMixtureBatch:
         if B > 0:
             is_cpu = wp.get_device(d).is_cpu
             with _cpu_tile_launch if is_cpu else contextlib.nullcontext():
-                wp.launch_tiled(
-                    F.fused_step_kernel, dim=[B], inputs=inputs, block_dim=self.block_dim, device=d
-                )
+                one_lane = self.block_dim == 1
+                kernel = F.fused_step_kernel_one_lane if one_lane else F.fused_step_kernel
+                wp.launch_tiled(kernel, dim=[B], inputs=inputs, block_dim=self.block_dim, device=d)
         new = Mixtures.allocate(n_out, _offsets(total))
         _launch(
             K.compact_kernel,

@@ -90,376 +90,391 @@ def detected_mass(
     return detection_probability * w * wp.exp(log_norm - f64(0.5) * d2)
 
 
-@wp.kernel
-def fused_step_kernel(
-    comp_off: wp.array(dtype=i32),
-    weights: wp.array(dtype=f64),
-    means: wp.array(dtype=vec2d),
-    covs: wp.array(dtype=mat22d),
-    types: wp.array(dtype=i32),
-    birth_ids: wp.array(dtype=i64),
-    ue_prev: wp.array(dtype=vec2d),
-    has_prev: wp.array(dtype=i32),
-    ue: wp.array(dtype=vec2d),
-    det_off: wp.array(dtype=i32),
-    detections: wp.array(dtype=vec2d),
-    next_birth_id: wp.array(dtype=i64),
-    noise: mat22d,
-    survival: f64,
-    exact: i32,
-    gate_threshold: f64,
-    detection_probability: f64,
-    clutter: f64,
-    prune_threshold: f64,
-    merge_threshold: f64,
-    max_components: int,
-    birth_weight: f64,
-    cand_slot: int,
-    # per-component scratch (comp_off layout)
-    w_pred: wp.array(dtype=f64),
-    h_pred: wp.array(dtype=vec2d),
-    S_inv: wp.array(dtype=mat22d),
-    log_norm: wp.array(dtype=f64),
-    # one lane only (stage 3 reads them back there, several lanes recompute them): the
-    # predicted moments, Kalman gain and posterior covariance
-    pred_mean: wp.array(dtype=vec2d),
-    pred_cov: wp.array(dtype=mat22d),
-    gain: wp.array(dtype=mat22d),
-    post_cov: wp.array(dtype=mat22d),
-    # one lane only, per-detection (det_off layout): the ranges sorted, and their detections
-    range_sorted: wp.array(dtype=f64),
-    range_order: wp.array(dtype=i32),
-    gate_bits: wp.array2d(dtype=wp.uint64),
-    gate_count: wp.array(dtype=i32),
-    # per-detection scratch (det_off layout)
-    denom: wp.array(dtype=f64),
-    # per-UE candidate slots: rows b * cand_slot ... (b + 1) * cand_slot
-    cw: wp.array(dtype=f64),
-    cm: wp.array(dtype=vec2d),
-    cP: wp.array(dtype=mat22d),
-    cP_inv: wp.array(dtype=mat22d),
-    ctype: wp.array(dtype=i32),
-    cbid: wp.array(dtype=i64),
-    sw: wp.array(dtype=f64),
-    sm: wp.array(dtype=vec2d),
-    sP: wp.array(dtype=mat22d),
-    keep: wp.array(dtype=i32),
-    sorted_cand: wp.array(dtype=i32),
-    members: wp.array2d(dtype=wp.uint64),
-    heads: wp.array(dtype=i32),
-    # per-UE scratch
-    n_heads: wp.array(dtype=i32),
-    # outputs: [overflow, largest candidate count], per detection, UE b's padded slot, per UE
-    status: wp.array(dtype=i32),
-    det_gated: wp.array(dtype=i32),
-    ow: wp.array(dtype=f64),
-    om: wp.array(dtype=vec2d),
-    oP: wp.array(dtype=mat22d),
-    otype: wp.array(dtype=i32),
-    obid: wp.array(dtype=i64),
-    post_count: wp.array(dtype=i32),
-    birth_count: wp.array(dtype=i32),
-    total_count: wp.array(dtype=i32),
-    next_birth_out: wp.array(dtype=i64),
-):
-    """One EK-PHD step of UE b (the stages of the module docstring). Every lane reaches every
-    barrier: a lane with nothing to do in a stage skips its loop, none returns early."""
-    b, lane = wp.tid()
-    lanes = wp.block_dim()
-    c0 = comp_off[b]
-    J = comp_off[b + 1] - c0
-    d0 = det_off[b]
-    M = det_off[b + 1] - d0
-    now = ue[b]
-    prev = now
-    if has_prev[b] != 0:
-        prev = ue_prev[b]
-    base = b * cand_slot
-    slot = b * max_components + 2 * d0  # phd_kernels.slot_kernel
-    fits = M <= MAX_DETECTIONS
+def _make_fused_step_kernel(one_lane: bool) -> wp.Kernel:
+    """The fused step kernel for one lane per UE (``one_lane``: the CPU) or several (CUDA).
 
-    # 1. per component: prediction, update terms and gate bits (phd_kernels.pair_kernel).
-    # One lane sorts the detections by range first (stable insertion sort, M <= 128) and
-    # tests, per component, only those in a window around its predicted range that holds
-    # every detection the range screen below can pass (~5 of 30 in the service's load)
-    if fits and lanes == 1:
-        for j in range(M):
-            r = detections[d0 + j][0]
-            t = int(j)
-            while t > 0:
-                if range_sorted[d0 + t - 1] <= r:
-                    break
-                range_sorted[d0 + t] = range_sorted[d0 + t - 1]
-                range_order[d0 + t] = range_order[d0 + t - 1]
-                t = t - 1
-            range_sorted[d0 + t] = r
-            range_order[d0 + t] = j
-    if fits:
-        for i in range(lane, J, lanes):
-            k = c0 + i
-            m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
-            h, S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
-            w_pred[k] = survival * weights[k]
-            h_pred[k] = h
-            S_inv[k] = Si
-            log_norm[k] = ln
-            if lanes == 1:
-                pred_mean[k] = m
-                pred_cov[k] = P
-                gain[k] = Kg
-                post_cov[k] = P_post
-            # d2 >= nu_r^2 / S_rr (the range marginal), so a pair with nu_r^2 above this bound
-            # is outside the gate without its wrapped azimuth; the margin keeps every pair
-            # whose computed d2 could round to <= T_G
-            range_bound = gate_threshold * S[0, 0] * GATE_SCREEN_MARGIN
-            n_gated = int(0)
-            if lanes == 1:
-                for w in range(GATE_WORDS):
-                    gate_bits[k, w] = wp.uint64(0)
-                # the window is wider than the screen by far more than rounding can move
-                # |dr| or h_r -+ half: the screen itself still decides, as below
-                half = wp.sqrt(range_bound) * f64(1.000001) + wp.abs(h[0]) * f64(1e-12)
-                lo = int(0)
-                hi = int(M)
-                while lo < hi:  # the first sorted range >= h_r - half
-                    mid = (lo + hi) // 2
-                    if range_sorted[d0 + mid] < h[0] - half:
-                        lo = mid + 1
-                    else:
-                        hi = mid
-                t = lo
-                while t < M:
-                    if range_sorted[d0 + t] > h[0] + half:
+    One body, two kernels: the one-lane stages (range-sorted gating window, component-major
+    denominators, stage 1's moments read back, running sums) are chosen at code generation
+    (``wp.static``), so the several-lane kernel carries none of their code or registers.
+    """
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def fused_step_kernel(
+        comp_off: wp.array(dtype=i32),
+        weights: wp.array(dtype=f64),
+        means: wp.array(dtype=vec2d),
+        covs: wp.array(dtype=mat22d),
+        types: wp.array(dtype=i32),
+        birth_ids: wp.array(dtype=i64),
+        ue_prev: wp.array(dtype=vec2d),
+        has_prev: wp.array(dtype=i32),
+        ue: wp.array(dtype=vec2d),
+        det_off: wp.array(dtype=i32),
+        detections: wp.array(dtype=vec2d),
+        next_birth_id: wp.array(dtype=i64),
+        noise: mat22d,
+        survival: f64,
+        exact: i32,
+        gate_threshold: f64,
+        detection_probability: f64,
+        clutter: f64,
+        prune_threshold: f64,
+        merge_threshold: f64,
+        max_components: int,
+        birth_weight: f64,
+        cand_slot: int,
+        # per-component scratch (comp_off layout)
+        w_pred: wp.array(dtype=f64),
+        h_pred: wp.array(dtype=vec2d),
+        S_inv: wp.array(dtype=mat22d),
+        log_norm: wp.array(dtype=f64),
+        # one lane only (stage 3 reads them back there, several lanes recompute them): the
+        # predicted moments, Kalman gain and posterior covariance
+        pred_mean: wp.array(dtype=vec2d),
+        pred_cov: wp.array(dtype=mat22d),
+        gain: wp.array(dtype=mat22d),
+        post_cov: wp.array(dtype=mat22d),
+        # one lane only, per-detection (det_off layout): the ranges sorted, and their detections
+        range_sorted: wp.array(dtype=f64),
+        range_order: wp.array(dtype=i32),
+        gate_bits: wp.array2d(dtype=wp.uint64),
+        gate_count: wp.array(dtype=i32),
+        # per-detection scratch (det_off layout)
+        denom: wp.array(dtype=f64),
+        # per-UE candidate slots: rows b * cand_slot ... (b + 1) * cand_slot
+        cw: wp.array(dtype=f64),
+        cm: wp.array(dtype=vec2d),
+        cP: wp.array(dtype=mat22d),
+        cP_inv: wp.array(dtype=mat22d),
+        ctype: wp.array(dtype=i32),
+        cbid: wp.array(dtype=i64),
+        sw: wp.array(dtype=f64),
+        sm: wp.array(dtype=vec2d),
+        sP: wp.array(dtype=mat22d),
+        keep: wp.array(dtype=i32),
+        sorted_cand: wp.array(dtype=i32),
+        members: wp.array2d(dtype=wp.uint64),
+        heads: wp.array(dtype=i32),
+        # per-UE scratch
+        n_heads: wp.array(dtype=i32),
+        # outputs: [overflow, largest candidate count], per detection, UE b's padded slot, per UE
+        status: wp.array(dtype=i32),
+        det_gated: wp.array(dtype=i32),
+        ow: wp.array(dtype=f64),
+        om: wp.array(dtype=vec2d),
+        oP: wp.array(dtype=mat22d),
+        otype: wp.array(dtype=i32),
+        obid: wp.array(dtype=i64),
+        post_count: wp.array(dtype=i32),
+        birth_count: wp.array(dtype=i32),
+        total_count: wp.array(dtype=i32),
+        next_birth_out: wp.array(dtype=i64),
+    ):
+        """One EK-PHD step of UE b (the stages of the module docstring). Every lane reaches every
+        barrier: a lane with nothing to do in a stage skips its loop, none returns early."""
+        b, lane = wp.tid()
+        lanes = wp.block_dim()
+        c0 = comp_off[b]
+        J = comp_off[b + 1] - c0
+        d0 = det_off[b]
+        M = det_off[b + 1] - d0
+        now = ue[b]
+        prev = now
+        if has_prev[b] != 0:
+            prev = ue_prev[b]
+        base = b * cand_slot
+        slot = b * max_components + 2 * d0  # phd_kernels.slot_kernel
+        fits = M <= MAX_DETECTIONS
+
+        # 1. per component: prediction, update terms and gate bits (phd_kernels.pair_kernel).
+        # One lane sorts the detections by range first (stable insertion sort, M <= 128) and
+        # tests, per component, only those in a window around its predicted range that holds
+        # every detection the range screen below can pass (~5 of 30 in the service's load)
+        if fits and wp.static(one_lane):
+            for j in range(M):
+                r = detections[d0 + j][0]
+                t = int(j)
+                while t > 0:
+                    if range_sorted[d0 + t - 1] <= r:
                         break
-                    j = range_order[d0 + t]
-                    if in_gate(detections[d0 + j], h, Si, range_bound, gate_threshold):
-                        gate_bits[k, j // 64] = gate_bits[k, j // 64] | (ONE << wp.uint64(j % 64))
-                        n_gated = n_gated + 1
-                    t = t + 1
-            else:
-                for w in range(GATE_WORDS):
-                    bits = wp.uint64(0)
-                    for j in range(64 * w, wp.min(64 * w + 64, M)):
+                    range_sorted[d0 + t] = range_sorted[d0 + t - 1]
+                    range_order[d0 + t] = range_order[d0 + t - 1]
+                    t = t - 1
+                range_sorted[d0 + t] = r
+                range_order[d0 + t] = j
+        if fits:
+            for i in range(lane, J, lanes):
+                k = c0 + i
+                m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
+                h, S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
+                w_pred[k] = survival * weights[k]
+                h_pred[k] = h
+                S_inv[k] = Si
+                log_norm[k] = ln
+                if wp.static(one_lane):
+                    pred_mean[k] = m
+                    pred_cov[k] = P
+                    gain[k] = Kg
+                    post_cov[k] = P_post
+                # d2 >= nu_r^2 / S_rr (the range marginal), so a pair with nu_r^2 above this bound
+                # is outside the gate without its wrapped azimuth; the margin keeps every pair
+                # whose computed d2 could round to <= T_G
+                range_bound = gate_threshold * S[0, 0] * GATE_SCREEN_MARGIN
+                n_gated = int(0)
+                if wp.static(one_lane):
+                    for w in range(GATE_WORDS):
+                        gate_bits[k, w] = wp.uint64(0)
+                    # the window is wider than the screen by far more than rounding can move
+                    # |dr| or h_r -+ half: the screen itself still decides, as below
+                    half = wp.sqrt(range_bound) * f64(1.000001) + wp.abs(h[0]) * f64(1e-12)
+                    lo = int(0)
+                    hi = int(M)
+                    while lo < hi:  # the first sorted range >= h_r - half
+                        mid = (lo + hi) // 2
+                        if range_sorted[d0 + mid] < h[0] - half:
+                            lo = mid + 1
+                        else:
+                            hi = mid
+                    t = lo
+                    while t < M:
+                        if range_sorted[d0 + t] > h[0] + half:
+                            break
+                        j = range_order[d0 + t]
                         if in_gate(detections[d0 + j], h, Si, range_bound, gate_threshold):
-                            bits = bits | (ONE << wp.uint64(j - 64 * w))
+                            word = gate_bits[k, j // 64]
+                            gate_bits[k, j // 64] = word | (ONE << wp.uint64(j % 64))
                             n_gated = n_gated + 1
-                    gate_bits[k, w] = bits
-            gate_count[k] = n_gated
-    barrier()
+                        t = t + 1
+                else:
+                    for w in range(GATE_WORDS):
+                        bits = wp.uint64(0)
+                        for j in range(64 * w, wp.min(64 * w + 64, M)):
+                            if in_gate(detections[d0 + j], h, Si, range_bound, gate_threshold):
+                                bits = bits | (ONE << wp.uint64(j - 64 * w))
+                                n_gated = n_gated + 1
+                        gate_bits[k, w] = bits
+                gate_count[k] = n_gated
+        barrier()
 
-    n_cand = J
-    if fits:
-        for i in range(J):
-            n_cand = n_cand + gate_count[c0 + i]
-    ok = fits and n_cand <= cand_slot
-    if lane == 0:
-        wp.atomic_max(status, 1, n_cand)
-        if not ok:
-            status[0] = 1
+        n_cand = J
+        if fits:
+            for i in range(J):
+                n_cand = n_cand + gate_count[c0 + i]
+        ok = fits and n_cand <= cand_slot
+        if lane == 0:
+            wp.atomic_max(status, 1, n_cand)
+            if not ok:
+                status[0] = 1
 
-    # 2. per detection: lambda_c + sum_i P_D w_i q_ij over the gated i (detection_norm_kernel);
-    # one lane (the CPU) walks the gate bits component-major instead, each word read once and
-    # only the gated pairs visited, adding to each detection's sum in the same order of i
-    if ok and lanes == 1:
-        for j in range(M):
-            denom[d0 + j] = f64(0.0)
-            det_gated[d0 + j] = 0
-        for i in range(J):
-            k = c0 + i
-            if gate_count[k] == 0:
-                continue
-            for w in range(GATE_WORDS):
-                bits = gate_bits[k, w]
-                if bits == wp.uint64(0):
-                    continue
-                for j in range(64 * w, wp.min(64 * w + 64, M)):
-                    if bit_set(bits, j):
-                        denom[d0 + j] = denom[d0 + j] + detected_mass(
-                            detections[d0 + j], h_pred[k], S_inv[k], log_norm[k], w_pred[k],
-                            detection_probability,
-                        )  # fmt: skip
-                        det_gated[d0 + j] = 1
-        for j in range(M):
-            denom[d0 + j] = clutter + denom[d0 + j]
-    elif ok:
-        for j in range(lane, M, lanes):
-            z = detections[d0 + j]
-            s = f64(0.0)
-            g = int(0)
+        # 2. per detection: lambda_c + sum_i P_D w_i q_ij over the gated i (detection_norm_kernel);
+        # one lane (the CPU) walks the gate bits component-major instead, each word read once and
+        # only the gated pairs visited, adding to each detection's sum in the same order of i
+        if ok and wp.static(one_lane):
+            for j in range(M):
+                denom[d0 + j] = f64(0.0)
+                det_gated[d0 + j] = 0
             for i in range(J):
                 k = c0 + i
-                if bit_set(gate_bits[k, j // 64], j):
-                    s = s + detected_mass(
-                        z, h_pred[k], S_inv[k], log_norm[k], w_pred[k], detection_probability
-                    )
-                    g = 1
-            denom[d0 + j] = clutter + s
-            det_gated[d0 + j] = g
-    barrier()
-
-    # 3. per component: the missed copy, then the gated pairs' posteriors (missed_kernel,
-    # detected_kernel); several lanes recompute the terms rather than store them (one lane reads
-    # stage 1's back: no memory traffic to save there). A component's first pair
-    # row is J + the gated pairs of the components before it: a running sum for one lane, a
-    # sum per component for several (so in the stages below: cap rows, birth ranks)
-    if ok:
-        pairs_before = int(0)
-        for i in range(lane, J, lanes):
-            k = c0 + i
-            first_pair = pairs_before
-            if lanes == 1:
-                pairs_before = pairs_before + gate_count[k]
-            else:
-                for e in range(i):
-                    first_pair = first_pair + gate_count[c0 + e]
-            m = vec2d()
-            P = mat22d()
-            if lanes == 1:
-                m = pred_mean[k]
-                P = pred_cov[k]
-            else:
-                m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
-            wi = w_pred[k]
-            pos = base + i
-            cw[pos] = (f64(1.0) - detection_probability) * wi
-            cm[pos] = m
-            cP[pos] = P
-            cP_inv[pos] = inverse22(P)
-            ctype[pos] = types[k]
-            cbid[pos] = birth_ids[k]
-            if gate_count[k] == 0:
-                continue
-            h = h_pred[k]
-            Si = S_inv[k]
-            ln = log_norm[k]
-            Kg = mat22d()
-            P_post = mat22d()
-            if lanes == 1:
-                Kg = gain[k]
-                P_post = post_cov[k]
-            else:
-                h, _S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
-            pos = base + J + first_pair
-            P_post_inv = inverse22(P_post)
+                if gate_count[k] == 0:
+                    continue
+                for w in range(GATE_WORDS):
+                    bits = gate_bits[k, w]
+                    if bits == wp.uint64(0):
+                        continue
+                    for j in range(64 * w, wp.min(64 * w + 64, M)):
+                        if bit_set(bits, j):
+                            denom[d0 + j] = denom[d0 + j] + detected_mass(
+                                detections[d0 + j], h_pred[k], S_inv[k], log_norm[k], w_pred[k],
+                                detection_probability,
+                            )  # fmt: skip
+                            det_gated[d0 + j] = 1
             for j in range(M):
-                if bit_set(gate_bits[k, j // 64], j):
-                    nu = innovation(detections[d0 + j], h)
-                    q = wp.exp(ln - f64(0.5) * mahalanobis2(nu, Si))
-                    cw[pos] = detection_probability * wi * q / denom[d0 + j]
-                    cm[pos] = posterior_mean(m, Kg, nu)
-                    cP[pos] = P_post
-                    cP_inv[pos] = P_post_inv
-                    ctype[pos] = types[k]
-                    cbid[pos] = birth_ids[k]
-                    pos = pos + 1
-    barrier()
+                denom[d0 + j] = clutter + denom[d0 + j]
+        elif ok:
+            for j in range(lane, M, lanes):
+                z = detections[d0 + j]
+                s = f64(0.0)
+                g = int(0)
+                for i in range(J):
+                    k = c0 + i
+                    if bit_set(gate_bits[k, j // 64], j):
+                        s = s + detected_mass(
+                            z, h_pred[k], S_inv[k], log_norm[k], w_pred[k], detection_probability
+                        )
+                        g = 1
+                denom[d0 + j] = clutter + s
+                det_gated[d0 + j] = g
+        barrier()
 
-    # 4. prune and sort by weight, stable, descending (prune_rank_kernel): sorted_cand holds
-    # candidate rows; one lane (the CPU) merge-sorts, O(n log n), several lanes rank in
-    # parallel, O(n) each
-    end = base + n_cand
-    n = int(0)
-    if ok and lanes == 1:
-        n = sort_by_weight(cw, base, end, prune_threshold, sorted_cand, heads)
-    elif ok:
-        for e in range(base, end):
-            if cw[e] >= prune_threshold:
-                n = n + 1
-        for k in range(base + lane, end, lanes):
-            if cw[k] >= prune_threshold:
-                rank, _n = weight_rank(cw, base, end, k, prune_threshold)
-                sorted_cand[base + rank] = k
-    barrier()
+        # 3. per component: the missed copy, then the gated pairs' posteriors (missed_kernel,
+        # detected_kernel); several lanes recompute the terms rather than store them (one lane reads
+        # stage 1's back: no memory traffic to save there). A component's first pair
+        # row is J + the gated pairs of the components before it: a running sum for one lane, a
+        # sum per component for several (so in the stages below: cap rows, birth ranks)
+        if ok:
+            pairs_before = int(0)
+            for i in range(lane, J, lanes):
+                k = c0 + i
+                first_pair = pairs_before
+                if wp.static(one_lane):
+                    pairs_before = pairs_before + gate_count[k]
+                else:
+                    for e in range(i):
+                        first_pair = first_pair + gate_count[c0 + e]
+                m = vec2d()
+                P = mat22d()
+                if wp.static(one_lane):
+                    m = pred_mean[k]
+                    P = pred_cov[k]
+                else:
+                    m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
+                wi = w_pred[k]
+                pos = base + i
+                cw[pos] = (f64(1.0) - detection_probability) * wi
+                cm[pos] = m
+                cP[pos] = P
+                cP_inv[pos] = inverse22(P)
+                ctype[pos] = types[k]
+                cbid[pos] = birth_ids[k]
+                if gate_count[k] == 0:
+                    continue
+                h = h_pred[k]
+                Si = S_inv[k]
+                ln = log_norm[k]
+                Kg = mat22d()
+                P_post = mat22d()
+                if wp.static(one_lane):
+                    Kg = gain[k]
+                    P_post = post_cov[k]
+                else:
+                    h, _S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
+                pos = base + J + first_pair
+                P_post_inv = inverse22(P_post)
+                for j in range(M):
+                    if bit_set(gate_bits[k, j // 64], j):
+                        nu = innovation(detections[d0 + j], h)
+                        q = wp.exp(ln - f64(0.5) * mahalanobis2(nu, Si))
+                        cw[pos] = detection_probability * wi * q / denom[d0 + j]
+                        cm[pos] = posterior_mean(m, Kg, nu)
+                        cP[pos] = P_post
+                        cP_inv[pos] = P_post_inv
+                        ctype[pos] = types[k]
+                        cbid[pos] = birth_ids[k]
+                        pos = pos + 1
+        barrier()
 
-    # 5. merge-gate bit rows per (sorted position, word) (merge_rows_kernel), then the heads
-    # (merge_heads_kernel) by one lane; one lane alone (the CPU) does both in one greedy pass
-    n_words = (n + 63) // 64  # words past the last candidate stay unread
-    if ok and lanes == 1:
-        n_heads[b] = greedy_heads(
-            sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members, heads
-        )
-    elif ok:
-        for t in range(lane, n * n_words, lanes):
-            a = t // n_words
-            w = t % n_words
-            members[base + a, w] = merge_row_word(
-                sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, wp.uint64(0)
+        # 4. prune and sort by weight, stable, descending (prune_rank_kernel): sorted_cand holds
+        # candidate rows; one lane (the CPU) merge-sorts, O(n log n), several lanes rank in
+        # parallel, O(n) each
+        end = base + n_cand
+        n = int(0)
+        if ok and wp.static(one_lane):
+            n = sort_by_weight(cw, base, end, prune_threshold, sorted_cand, heads)
+        elif ok:
+            for e in range(base, end):
+                if cw[e] >= prune_threshold:
+                    n = n + 1
+            for k in range(base + lane, end, lanes):
+                if cw[k] >= prune_threshold:
+                    rank, _n = weight_rank(cw, base, end, k, prune_threshold)
+                    sorted_cand[base + rank] = k
+        barrier()
+
+        # 5. merge-gate bit rows per (sorted position, word) (merge_rows_kernel), then the heads
+        # (merge_heads_kernel) by one lane; one lane alone (the CPU) does both in one greedy pass
+        n_words = (n + 63) // 64  # words past the last candidate stay unread
+        if ok and wp.static(one_lane):
+            n_heads[b] = greedy_heads(
+                sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members, heads
             )
-    barrier()
-    if ok and lanes > 1 and lane == 0:
-        n_heads[b] = pick_heads(members, base, n, n_words, heads)
-    barrier()
-
-    # 6. per cluster: moment matching (merge_clusters_kernel), the cap, the write
-    nh = int(0)
-    if ok:
-        nh = n_heads[b]
-        for hc in range(lane, nh, lanes):
-            a = heads[base + hc]
-            if nh == n:
-                ii = sorted_cand[base + a]
-                sw[base + hc] = cw[ii]
-                sm[base + hc] = cm[ii]
-                sP[base + hc] = cP[ii]
-            else:
-                wsum, mu, P = cluster_moments(
-                    members, base + a, sorted_cand, base, a, n, cw, cm, cP
+        elif ok:
+            for t in range(lane, n * n_words, lanes):
+                a = t // n_words
+                w = t % n_words
+                members[base + a, w] = merge_row_word(
+                    sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, wp.uint64(0)
                 )
-                sw[base + hc] = wsum
-                sm[base + hc] = mu
-                sP[base + hc] = P
-    barrier()
-    if ok:  # cap_keep_kernel
-        for hc in range(lane, nh, lanes):
-            keep[base + hc] = cap_keep(sw, base, nh, hc, max_components)
-    barrier()
-    post = wp.min(nh, max_components)
-    if ok:  # cap_write_kernel
-        kept_before = int(0)
-        for hc in range(lane, nh, lanes):
-            if keep[base + hc] != 0:
-                dst = slot + kept_before
-                if lanes == 1:
-                    kept_before = kept_before + 1
-                else:
-                    for e in range(hc):
-                        dst = dst + keep[base + e]
-                first = sorted_cand[base + heads[base + hc]]
-                ow[dst] = sw[base + hc]
-                om[dst] = sm[base + hc]
-                oP[dst] = sP[base + hc]
-                otype[dst] = ctype[first]
-                obid[dst] = cbid[first]
+        barrier()
+        if ok and wp.static(not one_lane) and lane == 0:
+            n_heads[b] = pick_heads(members, base, n, n_words, heads)
+        barrier()
 
-        # 7. per detection: births of the ungated ones after the posterior (births_kernel)
-        n_birth = int(0)
-        for j in range(M):
-            if det_gated[d0 + j] == 0:
-                n_birth = n_birth + 1
-        bid0 = next_birth_id[b]
-        births_before = int(0)
-        for j in range(lane, M, lanes):
-            if det_gated[d0 + j] == 0:
-                rank = births_before
-                if lanes == 1:
-                    births_before = births_before + 1
+        # 6. per cluster: moment matching (merge_clusters_kernel), the cap, the write
+        nh = int(0)
+        if ok:
+            nh = n_heads[b]
+            for hc in range(lane, nh, lanes):
+                a = heads[base + hc]
+                if nh == n:
+                    ii = sorted_cand[base + a]
+                    sw[base + hc] = cw[ii]
+                    sm[base + hc] = cm[ii]
+                    sP[base + hc] = cP[ii]
                 else:
-                    for e in range(j):
-                        if det_gated[d0 + e] == 0:
-                            rank = rank + 1
-                m, P = birth_component(detections[d0 + j], now, noise)
-                for blk in range(2):
-                    dst_b = slot + post + blk * n_birth + rank
-                    ow[dst_b] = birth_weight
-                    om[dst_b] = m
-                    oP[dst_b] = P
-                    otype[dst_b] = blk
-                    obid[dst_b] = bid0 + wp.int64(rank)
-        if lane == 0:
-            post_count[b] = post
-            birth_count[b] = n_birth
-            total_count[b] = post + 2 * n_birth
-            next_birth_out[b] = bid0 + wp.int64(n_birth)
+                    wsum, mu, P = cluster_moments(
+                        members, base + a, sorted_cand, base, a, n, cw, cm, cP
+                    )
+                    sw[base + hc] = wsum
+                    sm[base + hc] = mu
+                    sP[base + hc] = P
+        barrier()
+        if ok:  # cap_keep_kernel
+            for hc in range(lane, nh, lanes):
+                keep[base + hc] = cap_keep(sw, base, nh, hc, max_components)
+        barrier()
+        post = wp.min(nh, max_components)
+        if ok:  # cap_write_kernel
+            kept_before = int(0)
+            for hc in range(lane, nh, lanes):
+                if keep[base + hc] != 0:
+                    dst = slot + kept_before
+                    if wp.static(one_lane):
+                        kept_before = kept_before + 1
+                    else:
+                        for e in range(hc):
+                            dst = dst + keep[base + e]
+                    first = sorted_cand[base + heads[base + hc]]
+                    ow[dst] = sw[base + hc]
+                    om[dst] = sm[base + hc]
+                    oP[dst] = sP[base + hc]
+                    otype[dst] = ctype[first]
+                    obid[dst] = cbid[first]
+
+            # 7. per detection: births of the ungated ones after the posterior (births_kernel)
+            n_birth = int(0)
+            for j in range(M):
+                if det_gated[d0 + j] == 0:
+                    n_birth = n_birth + 1
+            bid0 = next_birth_id[b]
+            births_before = int(0)
+            for j in range(lane, M, lanes):
+                if det_gated[d0 + j] == 0:
+                    rank = births_before
+                    if wp.static(one_lane):
+                        births_before = births_before + 1
+                    else:
+                        for e in range(j):
+                            if det_gated[d0 + e] == 0:
+                                rank = rank + 1
+                    m, P = birth_component(detections[d0 + j], now, noise)
+                    for blk in range(2):
+                        dst_b = slot + post + blk * n_birth + rank
+                        ow[dst_b] = birth_weight
+                        om[dst_b] = m
+                        oP[dst_b] = P
+                        otype[dst_b] = blk
+                        obid[dst_b] = bid0 + wp.int64(rank)
+            if lane == 0:
+                post_count[b] = post
+                birth_count[b] = n_birth
+                total_count[b] = post + 2 * n_birth
+                next_birth_out[b] = bid0 + wp.int64(n_birth)
+
+    return fused_step_kernel
+
+
+fused_step_kernel = _make_fused_step_kernel(one_lane=False)  # several lanes per UE (CUDA)
+fused_step_kernel_one_lane = _make_fused_step_kernel(one_lane=True)  # block_dim 1 (CPU)
 
 
 @wp.kernel
