@@ -1,9 +1,11 @@
 # ruff: noqa: UP018, RUF046  (Warp needs int(0) to declare a variable mutated in a dynamic loop)
 """The whole EK-PHD step of a UE in one block: one launch for a ragged batch of UEs (float64).
 
-``fused_step_kernel`` is launched tiled, one block per UE b; the block's lanes share the
-stages of :mod:`radarmap.kernels.phd_kernels` (same operation order, so the results equal the
-multi-launch step and the numpy stepper to rounding) and meet at a barrier between stages:
+``fused_step_kernel`` (several lanes, CUDA) and ``fused_step_kernel_one_lane`` (block_dim 1,
+the CPU; :func:`_make_fused_step_kernel`) are launched tiled, one block per UE b; the lanes
+share the stages of :mod:`radarmap.kernels.phd_kernels` (same operation order, so the results
+equal the multi-launch step and the numpy stepper to rounding) and meet at a barrier between
+stages:
 
 1. lanes over components i: prediction, update terms, gate bits g_ij = d2_ij <= T_G;
 2. lanes over detections j: denominator lambda_c + sum_i P_D w_i q_ij (gated i, in order);
