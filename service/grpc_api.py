@@ -239,44 +239,29 @@ def split_push_request(data: bytes) -> tuple[bytes, bool]:
     return request.batch.SerializeToString(), request.wait_for_step
 
 
+_HANDLER_KINDS = {  # (client streaming, server streaming) -> grpc's handler constructor
+    (False, False): grpc.unary_unary_rpc_method_handler,
+    (True, False): grpc.stream_unary_rpc_method_handler,
+    (False, True): grpc.unary_stream_rpc_method_handler,
+    (True, True): grpc.stream_stream_rpc_method_handler,
+}
+
+
 def method_handlers(servicer: MappingServicer) -> dict[str, grpc.RpcMethodHandler]:
-    """The MappingService's method table: ``mapping_service_pb2_grpc``'s, except that
-    PushBatch has no request deserializer (its handler takes the request's bytes)."""
-    unary_unary = grpc.unary_unary_rpc_method_handler
-    return {
-        "CreateDevice": unary_unary(
-            servicer.CreateDevice,
-            pb.CreateDeviceRequest.FromString,
-            pb.CreateDeviceResponse.SerializeToString,
-        ),
-        "PushBatch": unary_unary(servicer.PushBatch, None, pb.PushBatchResponse.SerializeToString),
-        "StreamBatches": grpc.stream_unary_rpc_method_handler(
-            servicer.StreamBatches,
-            pb.StreamBatchesRequest.FromString,
-            pb.StreamBatchesResponse.SerializeToString,
-        ),
-        "GetMap": unary_unary(
-            servicer.GetMap, pb.GetMapRequest.FromString, pb.GetMapResponse.SerializeToString
-        ),
-        "WatchMap": grpc.unary_stream_rpc_method_handler(
-            servicer.WatchMap, pb.WatchMapRequest.FromString, pb.WatchMapResponse.SerializeToString
-        ),
-        "ListDevices": unary_unary(
-            servicer.ListDevices,
-            pb.ListDevicesRequest.FromString,
-            pb.ListDevicesResponse.SerializeToString,
-        ),
-        "DeleteDevice": unary_unary(
-            servicer.DeleteDevice,
-            pb.DeleteDeviceRequest.FromString,
-            pb.DeleteDeviceResponse.SerializeToString,
-        ),
-        "GetServiceStats": unary_unary(
-            servicer.GetServiceStats,
-            pb.GetServiceStatsRequest.FromString,
-            pb.GetServiceStatsResponse.SerializeToString,
-        ),
-    }
+    """The MappingService's method table, from the proto's service descriptor as
+    ``mapping_service_pb2_grpc`` builds it, except that PushBatch has no request deserializer
+    (its handler takes the request's bytes)."""
+    table = {}
+    for method in pb.DESCRIPTOR.services_by_name["MappingService"].methods:
+        request = getattr(pb, method.input_type.name)
+        response = getattr(pb, method.output_type.name)
+        kind = _HANDLER_KINDS[(method.client_streaming, method.server_streaming)]
+        table[method.name] = kind(
+            getattr(servicer, method.name),
+            None if method.name == "PushBatch" else request.FromString,
+            response.SerializeToString,
+        )
+    return table
 
 
 def add_mapping_service(servicer: MappingServicer, server: grpc.aio.Server) -> None:

@@ -479,12 +479,11 @@ def test_zenoh_decode_fast_path_names_the_bad_field(mutate, message):
     [
         lambda b: pb.PushBatchRequest(batch=b).SerializeToString(),  # fast path
         lambda b: pb.PushBatchRequest(batch=b, wait_for_step=True).SerializeToString(),
+        # field order reversed (two messages concatenate into their merge): full parse
         lambda b: (
             pb.PushBatchRequest(wait_for_step=True).SerializeToString()
-            + b"\x0a"
-            + _varint(b.ByteSize())
-            + b.SerializeToString()
-        ),  # field order reversed: full parse
+            + pb.PushBatchRequest(batch=b).SerializeToString()
+        ),
         # field 1 twice: protobuf merges the two batches (the second's detections appended)
         lambda b: 2 * pb.PushBatchRequest(batch=b).SerializeToString(),
         lambda b: pb.PushBatchRequest(batch=b).SerializeToString() + b"\x18\x07",  # unknown
@@ -498,13 +497,6 @@ def test_push_request_split_equals_the_full_parse(request_bytes):
     raw, wait = split_push_request(data)
     assert wait == want.wait_for_step
     assert types_pb2.DetectionBatch.FromString(raw) == want.batch
-
-
-def _varint(n: int) -> bytes:
-    out = b""
-    while n >= 0x80:
-        out, n = out + bytes([n & 0x7F | 0x80]), n >> 7
-    return out + bytes([n])
 
 
 def test_push_request_split_refuses_truncated_bytes():
