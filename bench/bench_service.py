@@ -238,21 +238,25 @@ class _CoreProbe:
         }
 
 
-def _partition_main(cfg: ServiceConfig, backend: str, conn) -> None:
-    """A service process of a partitioned run: one ServiceThread, driven over ``conn``."""
+def _partition_main(cfg: ServiceConfig, backend: str, conn, probe_class: type) -> None:
+    """A service process of a partitioned run: one ServiceThread and its probe (a class
+    taking ``(core, target)``), whose methods are called by name over ``conn``."""
     with ServiceThread(cfg, _factory(backend)) as svc:
-        probe = _CoreProbe(svc.core, svc.target)
+        probe = probe_class(svc.core, svc.target)
         conn.send(("ready", svc.target))
         while (msg := conn.recv()) != "stop":
             conn.send(getattr(probe, msg)())
 
 
 class _PartitionProcess:
-    """A _CoreProbe of a service in its own process (``--partitions`` > 1)."""
+    """A probe (default _CoreProbe) of a service in its own process (``--partitions`` > 1);
+    ``call(name)`` runs the probe's method ``name`` there."""
 
-    def __init__(self, ctx, cfg: ServiceConfig, backend: str) -> None:
+    def __init__(
+        self, ctx, cfg: ServiceConfig, backend: str, probe_class: type = _CoreProbe
+    ) -> None:
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_partition_main, args=(cfg, backend, child))
+        self._proc = ctx.Process(target=_partition_main, args=(cfg, backend, child, probe_class))
 
     def __enter__(self) -> _PartitionProcess:
         self._proc.start()
@@ -265,18 +269,18 @@ class _PartitionProcess:
         self._conn.send("stop")
         self._proc.join(60)
 
-    def _call(self, name: str):
+    def call(self, name: str):
         self._conn.send(name)
         return self._conn.recv()
 
     def start(self) -> None:
-        self._call("start")
+        self.call("start")
 
     def applied(self) -> int:
-        return self._call("applied")
+        return self.call("applied")
 
     def report(self) -> dict:
-        return self._call("report")
+        return self.call("report")
 
 
 def _echo_main(conn) -> None:

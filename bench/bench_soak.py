@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -43,20 +44,28 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_service as bs  # the generator and helpers of bench_service.py
 
 from radarmap.service.config import ServiceConfig
+from radarmap.service.core import LatencyHistogram
 from radarmap.service.server import ServiceThread
 
 GRPC_PREFIX = "grpc"  # gRPC UEs' device ids: grpc-0000 ... (Zenoh UEs: ue-0000 ...)
 RETRY_CODES = ("RESOURCE_EXHAUSTED", "UNAVAILABLE", "DEADLINE_EXCEEDED")
 
 
-def _grpc_soak_load(target, devices, rate, detections, duration, deadline_s, go, queue) -> None:
-    """gRPC load generator (a separate process): ``devices`` UEs, one PushBatch per batch.
+def _grpc_soak_load(
+    targets, devices, rate, detections, duration, deadline_s, go, queue, mode, window
+) -> None:
+    """gRPC load generator (a separate process): ``devices`` UEs, UE i served by partition
+    i % len(targets) (its id prefixed as bench_service.partitioned_id does).
 
-    UE i sends its k-th batch (seq k + 1) at t0 + (k + i/N)/rate, or at once when it is behind
-    (no batch is skipped: a slow service slows the UE down). A refused batch is retried with the
-    same seq (and its original timestamp) after an exponential back-off (50 ms .. 1 s); at the
-    deadline (t0 + deadline_s) a UE stops and its unsent batches are counted as not sent.
-    Requests are pre-serialized PushBatchRequest bytes (field 1 = the batch).
+    UE i's k-th batch (seq k + 1) is due at t0 + (k + i/N)/rate and sent then, or at once when
+    the UE is behind (no batch is skipped: a slow service slows the UE down). ``mode`` "unary":
+    one PushBatch per batch, acknowledged by its reply; "stream": one StreamBatches call per
+    ``window`` consecutive batches, each written when due, all acknowledged by the call's
+    reply. A refused batch (unary) or window (stream) is sent again with the same seqs (and
+    their original timestamps) after an exponential back-off (50 ms .. 1 s; the service
+    acknowledges what it already accepted as duplicates); at the deadline (t0 + deadline_s) a
+    UE stops and its unacknowledged batches count as not sent. Requests are pre-serialized
+    bytes: field 1 is the batch in both PushBatchRequest and StreamBatchesRequest.
     """
     import grpc
 
@@ -64,22 +73,30 @@ def _grpc_soak_load(target, devices, rate, detections, duration, deadline_s, go,
     from radarmap.service.uesim import make_fleet, pingpong_index
     from radarmap_client.v1 import mapping_service_pb2 as pb
 
+    parts = len(targets)
     fleet = make_fleet(load_scenario("corridor"), devices, detections=detections, prefix="grpc")
-    prefixes = [bs._header_prefix(ue.device_id) for ue in fleet]
+    ids = [bs.partitioned_id(ue.device_id, i, parts) for i, ue in enumerate(fleet)]
+    prefixes = [bs._header_prefix(device_id) for device_id in ids]
     per_ue = round(duration * rate)
     period = 1.0 / rate
     queue.put({"ready": True})
     go.wait()
 
     async def main() -> dict:
-        channels = [grpc.aio.insecure_channel(target) for _ in range(4)]
+        channels = [[grpc.aio.insecure_channel(t) for _ in range(4)] for t in targets]
+        method = "/radarmap.v1.MappingService/" + (
+            "PushBatch" if mode == "unary" else "StreamBatches"
+        )
+        make = "unary_unary" if mode == "unary" else "stream_unary"
+        reply_type = pb.PushBatchResponse if mode == "unary" else pb.StreamBatchesResponse
         calls = [
-            ch.unary_unary(
-                "/radarmap.v1.MappingService/PushBatch",
-                request_serializer=None,
-                response_deserializer=pb.PushBatchResponse.FromString,
-            )
-            for ch in channels
+            [
+                getattr(ch, make)(
+                    method, request_serializer=None, response_deserializer=reply_type.FromString
+                )
+                for ch in per_target
+            ]
+            for per_target in channels
         ]
         acked = [0] * devices
         refused: dict[str, int] = {}
@@ -89,53 +106,85 @@ def _grpc_soak_load(target, devices, rate, detections, duration, deadline_s, go,
         max_lag = 0.0
         duplicates = 0
 
+        def request(i: int, k: int, stamp_ns: int) -> bytes:
+            ue = fleet[i]
+            batch = bs._timestamped(prefixes[i], k + 1, stamp_ns)
+            batch += ue.bodies[pingpong_index(k, len(ue.bodies), ue.start)]
+            return b"\x0a" + bs._varint(len(batch)) + batch
+
+        async def when_due(i: int, k: int, stamps: list, j: int) -> None:
+            """Wait until UE i's batch k is due; stamp it (stamps[j]) when first sent."""
+            nonlocal max_lag
+            if stamps[j] is not None:  # a retry: at once, with its first timestamp
+                return
+            due = t0 + (k + i / devices) * period
+            now = time.monotonic()
+            if due > now:
+                await asyncio.sleep(due - now)
+            else:
+                max_lag = max(max_lag, now - due)
+            stamps[j] = time.time_ns()
+
+        async def send(i: int, first: int, stamps: list) -> bool:
+            """UE i's batches first .. first + len(stamps) - 1 until acknowledged (True) or
+            the deadline / a code that is not retried (False); stamps[j] is the timestamp of
+            batch first + j once first sent (None before)."""
+            nonlocal duplicates
+            call = calls[i % parts][(i // parts) % 4]
+            backoff = 0.05
+            sent_at = [0.0]  # when the last batch of the request was handed to grpc
+
+            async def requests():
+                for j in range(len(stamps)):
+                    await when_due(i, first + j, stamps, j)
+                    sent_at[0] = time.monotonic()
+                    yield request(i, first + j, stamps[j])
+
+            while time.monotonic() < end:
+                try:
+                    if mode == "unary":
+                        await when_due(i, first, stamps, 0)
+                        sent_at[0] = time.monotonic()
+                        reply = await call(request(i, first, stamps[0]), timeout=30.0)
+                        duplicates += reply.duplicate
+                    else:
+                        reply = await call(requests(), timeout=30.0 + len(stamps) * period)
+                        duplicates += reply.duplicates
+                    rtts.append(time.monotonic() - sent_at[0])
+                    acked[i] += len(stamps)
+                    return True
+                except grpc.aio.AioRpcError as exc:
+                    code = exc.code().name
+                    refused[code] = refused.get(code, 0) + 1
+                    if code not in RETRY_CODES:
+                        return False
+                    await asyncio.sleep(backoff)
+                    backoff = min(2 * backoff, 1.0)
+            return False
+
         async def ue_main(i: int) -> None:
-            nonlocal max_lag, duplicates
-            ue, call = fleet[i], calls[i % len(calls)]
-            n = len(ue.bodies)
-            for k in range(per_ue):
-                due = t0 + (k + i / devices) * period
-                now = time.monotonic()
-                if due > now:
-                    await asyncio.sleep(due - now)
-                else:
-                    max_lag = max(max_lag, now - due)
-                batch = bs._timestamped(prefixes[i], k + 1, time.time_ns())
-                batch += ue.bodies[pingpong_index(k, n, ue.start)]
-                request = b"\x0a" + bs._varint(len(batch)) + batch
-                backoff = 0.05
-                while True:
-                    if time.monotonic() >= end:
-                        return
-                    sent = time.monotonic()
-                    try:
-                        reply = await call(request, timeout=30.0)
-                    except grpc.aio.AioRpcError as exc:
-                        code = exc.code().name
-                        refused[code] = refused.get(code, 0) + 1
-                        if code not in RETRY_CODES:
-                            return
-                        await asyncio.sleep(backoff)
-                        backoff = min(2 * backoff, 1.0)
-                        continue
-                    rtts.append(time.monotonic() - sent)
-                    duplicates += reply.duplicate
-                    acked[i] += 1
-                    break
+            size = 1 if mode == "unary" else window
+            for first in range(0, per_ue, size):
+                n = min(size, per_ue - first)
+                if not await send(i, first, [None] * n):
+                    return
 
         await asyncio.gather(*(ue_main(i) for i in range(devices)))
         wall = time.monotonic() - t0
-        for ch in channels:
-            await ch.close()
+        for per_target in channels:
+            for ch in per_target:
+                await ch.close()
         rt = np.asarray(rtts) * 1000.0 if rtts else np.zeros(1)
         total = sum(acked)
         return {
+            "mode": mode,
+            "stream_window": window if mode == "stream" else None,
             "scheduled": per_ue * devices,
             "acknowledged": total,
             "not_sent": per_ue * devices - total,
             "refused_attempts": refused,
             "acknowledged_duplicates": duplicates,
-            "acked_per_device": {ue.device_id: a for ue, a in zip(fleet, acked, strict=True)},
+            "acked_per_device": dict(zip(ids, acked, strict=True)),
             "send_wall_s": round(wall, 2),
             "ack_rate": round(total / wall, 1),
             "max_lag_behind_schedule_ms": round(1000 * max_lag, 1),
@@ -203,11 +252,80 @@ def rss_trend(samples: list[dict], t_load_end: float) -> dict:
     return out
 
 
-def _applied_by_prefix(core) -> dict[str, dict[str, int]]:
-    out: dict[str, dict[str, int]] = {"ue": {}, GRPC_PREFIX: {}}
-    for device_id, device in list(core.devices.items()):
-        out.setdefault(device_id.split("-", 1)[0], {})[device_id] = device.filter.steps
-    return out
+class SoakProbe:
+    """What the soak reads of one service (in this process, or in a partition's own process
+    through bench_service._PartitionProcess, which calls these methods by name)."""
+
+    def __init__(self, core, target: str) -> None:
+        self.core = core
+        self.target = target
+
+    def call(self, name: str):
+        return getattr(self, name)()
+
+    def sample(self) -> dict:
+        """The counters of a 5-s sample: RSS of this process, queue, latency bin counts."""
+        core, s = self.core, self.core.stats
+        with s.latency._lock:
+            counts = s.latency.counts.copy()
+        return {
+            "rss_mib": rss_mib(),
+            "accepted": s.accepted,
+            "applied": s.applied,
+            "pending": core.pending_total,
+            "zenoh_dropped": sum(s.zenoh_dropped.values()),
+            "grpc_rejected": s.grpc_rejected,
+            "counts": counts,
+        }
+
+    def final(self) -> dict:
+        """After the load: every device's applied steps, counters, latency, process CPU."""
+        s = self.core.stats
+        return {
+            "steps": {d: dev.filter.steps for d, dev in list(self.core.devices.items())},
+            "accepted": s.accepted,
+            "applied": s.applied,
+            "dropped": dict(s.zenoh_dropped),
+            "zenoh_received": s.zenoh_received,
+            "grpc_rejected": s.grpc_rejected,
+            "latency": s.latency.state(),
+            "cpu_s": time.process_time(),
+        }
+
+
+def _transport_of(device_id: str) -> str:
+    """The transport of a soak id ("ue": Zenoh, or GRPC_PREFIX), with or without ``p{k}-``."""
+    return GRPC_PREFIX if f"{GRPC_PREFIX}-" in device_id else "ue"
+
+
+def _service_configs(args, state_dir: str) -> list[ServiceConfig]:
+    """One durable service per partition: its own Zenoh endpoint and state directory
+    (``state_dir`` itself for one, ``state_dir/p{k}`` for several)."""
+    parts = args.partitions
+    return [
+        ServiceConfig(
+            grpc_address="127.0.0.1:0",
+            zenoh_listen=[f"tcp/127.0.0.1:{bs.free_port()}"],
+            device_patterns=bs.partition_patterns(k, parts),
+            backend=args.backend,
+            log_level="WARNING",
+            state_dir=state_dir if parts == 1 else os.path.join(state_dir, f"p{k}"),
+            fsync=args.fsync,
+            fsync_interval_ms=args.fsync_interval_ms,
+            snapshot_interval_s=args.snapshot_interval_s,
+            max_pending_per_device=args.max_pending,
+        )
+        for k in range(parts)
+    ]
+
+
+def _start_probes(stack: contextlib.ExitStack, cfgs: list[ServiceConfig], backend: str) -> list:
+    """A SoakProbe per service: in this process for one, else one process each."""
+    if len(cfgs) == 1:
+        svc = stack.enter_context(ServiceThread(cfgs[0]))
+        return [SoakProbe(svc.core, svc.target)]
+    ctx = mp.get_context("spawn")
+    return [stack.enter_context(bs._PartitionProcess(ctx, c, backend, SoakProbe)) for c in cfgs]
 
 
 def run_soak(args) -> dict:
@@ -215,46 +333,28 @@ def run_soak(args) -> dict:
     n_zenoh = args.devices - n_grpc
     state_dir = args.state_dir or tempfile.mkdtemp(prefix="radarmap-soak-")
     os.makedirs(state_dir, exist_ok=True)
-    endpoint = f"tcp/127.0.0.1:{bs.free_port()}"
-    cfg = ServiceConfig(
-        grpc_address="127.0.0.1:0",
-        zenoh_listen=[endpoint],
-        backend=args.backend,
-        log_level="WARNING",
-        state_dir=state_dir,
-        fsync=args.fsync,
-        fsync_interval_ms=args.fsync_interval_ms,
-        snapshot_interval_s=args.snapshot_interval_s,
-        max_pending_per_device=args.max_pending,
-    )
+    cfgs = _service_configs(args, state_dir)
+    endpoints = [c.zenoh_listen[0] for c in cfgs]
     ctx = mp.get_context("spawn")
     samples: list[dict] = []
-    with ServiceThread(cfg) as svc:
-        core = svc.core
-        lat = core.stats.latency
+    with contextlib.ExitStack() as stack:
+        probes = _start_probes(stack, cfgs, args.backend)
         zq, gq, go = ctx.Queue(), ctx.Queue(), ctx.Event()
         procs = []
         if n_zenoh:
             zp = ctx.Process(
                 target=bs._zenoh_load,
-                args=([endpoint], n_zenoh, args.rate, args.detections, args.duration, False, zq),
-            )
+                args=(endpoints, n_zenoh, args.rate, args.detections, args.duration, False, zq,
+                      (0, 1), args.partitions),
+            )  # fmt: skip
             procs.append(zp)
         if n_grpc:
             deadline = args.duration * 1.5 + 5.0
             gp = ctx.Process(
                 target=_grpc_soak_load,
-                args=(
-                    svc.target,
-                    n_grpc,
-                    args.rate,
-                    args.detections,
-                    args.duration,
-                    deadline,
-                    go,
-                    gq,
-                ),
-            )
+                args=([p.target for p in probes], n_grpc, args.rate, args.detections,
+                      args.duration, deadline, go, gq, args.grpc_mode, args.stream_window),
+            )  # fmt: skip
             procs.append(gp)
         for p in procs:
             p.start()
@@ -262,38 +362,40 @@ def run_soak(args) -> dict:
             assert zq.get(timeout=300)["ready"]
         if n_grpc:
             assert gq.get(timeout=300)["ready"]
+        edges = LatencyHistogram().edges
         go.set()
         t0 = time.monotonic()
-        prev_counts = lat.counts.copy()
-        prev_applied, prev_t = core.stats.applied, 0.0
+        prev_counts = sum(p.call("sample")["counts"] for p in probes)
+        prev_applied, prev_t = 0, 0.0
         zres = gres = None
         t_load_end = None
         drain_deadline = None
+        state: dict = {}
 
         def sample() -> None:
-            nonlocal prev_counts, prev_applied, prev_t
+            nonlocal prev_counts, prev_applied, prev_t, state
             t = time.monotonic() - t0
-            with lat._lock:
-                counts = lat.counts.copy()
-            win = counts - prev_counts
-            s = core.stats
+            parts = [p.call("sample") for p in probes]
+            state = {k: sum(x[k] for x in parts) for k in parts[0]}
+            win = state["counts"] - prev_counts
             dt = max(t - prev_t, 1e-9)
             samples.append(
                 {
                     "t_s": round(t, 1),
-                    "rss_mib": round(rss_mib(), 1),
-                    "accepted": s.accepted,
-                    "applied": s.applied,
-                    "applied_per_s": round((s.applied - prev_applied) / dt, 1),
-                    "pending": core.pending_total,
-                    "zenoh_dropped": sum(s.zenoh_dropped.values()),
-                    "grpc_rejected": s.grpc_rejected,
-                    "p50_ms": round(_quantile_ms(lat.edges, win, 0.5), 1),
-                    "p99_ms": round(_quantile_ms(lat.edges, win, 0.99), 1),
+                    "rss_mib": round(state["rss_mib"], 1),
+                    "rss_mib_partitions": [round(x["rss_mib"], 1) for x in parts],
+                    "accepted": state["accepted"],
+                    "applied": state["applied"],
+                    "applied_per_s": round((state["applied"] - prev_applied) / dt, 1),
+                    "pending": state["pending"],
+                    "zenoh_dropped": state["zenoh_dropped"],
+                    "grpc_rejected": state["grpc_rejected"],
+                    "p50_ms": round(_quantile_ms(edges, win, 0.5), 1),
+                    "p99_ms": round(_quantile_ms(edges, win, 0.99), 1),
                     "state_dir_mib": round(dir_mib(state_dir), 1),
                 }
             )
-            prev_counts, prev_applied, prev_t = counts, s.applied, t
+            prev_counts, prev_applied, prev_t = state["counts"], state["applied"], t
 
         sample()  # t = 0: before the first batch is applied
         next_sample = args.sample_s
@@ -307,33 +409,39 @@ def run_soak(args) -> dict:
             if loaded and t_load_end is None:
                 t_load_end = time.monotonic() - t0
                 drain_deadline = time.monotonic() + args.drain_timeout
-            if time.monotonic() - t0 >= next_sample:
+            if time.monotonic() - t0 >= next_sample or t_load_end is not None:
+                if time.monotonic() - t0 >= next_sample:
+                    next_sample += args.sample_s
                 sample()
-                next_sample += args.sample_s
             if t_load_end is not None:
-                done = core.pending_total == 0 and core.stats.applied >= core.stats.accepted
+                done = state["pending"] == 0 and state["applied"] >= state["accepted"]
                 if done or time.monotonic() > drain_deadline:
                     break
         drained_at = time.monotonic() - t0
-        sample()
         for p in procs:
             p.join(30)
-        s = core.stats
-        summary = s.latency.summary()
-        applied = _applied_by_prefix(core)
-        accepted, applied_total = s.accepted, s.applied
-        dropped = dict(s.zenoh_dropped)
-        zenoh_received, grpc_rejected = s.zenoh_received, s.grpc_rejected
-        cpu_s = time.process_time()
+        finals = [p.call("final") for p in probes]
         t_stop = time.monotonic()
     shutdown_s = round(time.monotonic() - t_stop, 2)  # drain, final snapshot, compaction
 
+    steps = {d: n for f in finals for d, n in f["steps"].items()}
+    applied = {"ue": {}, GRPC_PREFIX: {}}
+    for device_id, n in steps.items():
+        applied[_transport_of(device_id)][device_id] = n
+    dropped: dict[str, int] = {}
+    for f in finals:
+        for reason, n in f["dropped"].items():
+            dropped[reason] = dropped.get(reason, 0) + n
+    summary = LatencyHistogram.merged([f["latency"] for f in finals]).summary()
+    applied_total = sum(f["applied"] for f in finals)
     out: dict = {
         "mode": "soak",
         "backend": args.backend,
+        "partitions": args.partitions,
         "devices": args.devices,
         "zenoh_devices": n_zenoh,
         "grpc_devices": n_grpc,
+        "grpc_mode": args.grpc_mode,
         "rate_hz": args.rate,
         "detections": args.detections,
         "duration_s": args.duration,
@@ -342,12 +450,12 @@ def run_soak(args) -> dict:
         "max_pending_per_device": args.max_pending,
         "load_s": round(t_load_end or 0.0, 1),
         "drained_s": round(drained_at, 1),
-        "accepted": accepted,
+        "accepted": sum(f["accepted"] for f in finals),
         "applied": applied_total,
         "offered_rate_per_s": round(args.devices * args.rate, 1),
         "ingestion_rate_per_s": round(applied_total / max(drained_at, 1e-9), 1),  # load+drain
         **bs.latency_fields(summary),
-        "service_cpu_s": round(cpu_s, 1),
+        "service_cpu_s": round(sum(f["cpu_s"] for f in finals), 1),
     }
     ok = True
     if n_zenoh:
@@ -357,7 +465,7 @@ def run_soak(args) -> dict:
         ok &= z_lost == 0
         out["zenoh"] = {
             **zres,
-            "received": zenoh_received,
+            "received": sum(f["zenoh_received"] for f in finals),
             "applied": z_applied,
             "refused_counted": dropped,
             "lost": z_lost,
@@ -371,7 +479,7 @@ def run_soak(args) -> dict:
         out["grpc"] = {
             **gres,
             "applied": sum(g_applied.values()),
-            "service_rejected": grpc_rejected,
+            "service_rejected": sum(f["grpc_rejected"] for f in finals),
             "lost_acknowledged": lost,
             "applied_not_acknowledged": extra,
         }
@@ -382,7 +490,7 @@ def run_soak(args) -> dict:
     out.update(rss_trend(samples, t_load_end or samples[-1]["t_s"]))
     out["state_dir_mib_max"] = max(x["state_dir_mib"] for x in samples)
     if args.restart_check:
-        out["restart"] = restart_check(cfg, applied)
+        out["restart"] = restart_check(cfgs, steps)
         ok &= out["restart"]["mismatched_devices"] == 0
     out["ok"] = bool(ok)
     out["samples"] = samples
@@ -391,19 +499,21 @@ def run_soak(args) -> dict:
     return out
 
 
-def restart_check(cfg: ServiceConfig, applied: dict[str, dict[str, int]]) -> dict:
-    """Start the service again on the same state dir (Zenoh off); compare device steps."""
-    expected = {d: n for group in applied.values() for d, n in group.items()}
-    cfg2 = ServiceConfig(**{**cfg.__dict__, "zenoh_mode": "off", "zenoh_listen": []})
+def restart_check(cfgs: list[ServiceConfig], expected: dict[str, int]) -> dict:
+    """Start each partition's service again on its state dir (Zenoh off), one at a time in
+    this process; compare every device's steps with ``expected``."""
+    got: dict[str, int] = {}
+    recovered = []
     t = time.monotonic()
-    with ServiceThread(cfg2, None) as svc:
-        start_s = time.monotonic() - t
-        got = {d: dev.filter.steps for d, dev in svc.core.devices.items()}
-        recovered = svc.service.recovered
+    for cfg in cfgs:
+        cfg2 = ServiceConfig(**{**cfg.__dict__, "zenoh_mode": "off", "zenoh_listen": []})
+        with ServiceThread(cfg2, None) as svc:
+            got.update({d: dev.filter.steps for d, dev in svc.core.devices.items()})
+            recovered.append(svc.service.recovered)
     bad = [d for d in expected if got.get(d) != expected[d]]
     return {
-        "start_s": round(start_s, 2),
-        "recovered": recovered,
+        "start_s": round(time.monotonic() - t, 2),
+        "recovered": recovered[0] if len(recovered) == 1 else recovered,
         "devices": len(got),
         "mismatched_devices": len(bad) + len(set(got) - set(expected)),
     }
@@ -412,6 +522,20 @@ def restart_check(cfg: ServiceConfig, applied: dict[str, dict[str, int]]) -> dic
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--backend", choices=["numpy", "vectorized", "warp"], default="vectorized")
+    p.add_argument(
+        "--partitions",
+        type=int,
+        default=1,
+        help="service processes, each serving the device ids with its prefix p{k}- and "
+        "keeping its state in STATE_DIR/p{k} (1: the service in this process)",
+    )
+    p.add_argument(
+        "--grpc-mode",
+        choices=["unary", "stream"],
+        default="unary",
+        help="gRPC UEs: one PushBatch per batch, or one StreamBatches call per window",
+    )
+    p.add_argument("--stream-window", type=int, default=10, help="batches per StreamBatches call")
     p.add_argument("--devices", type=int, default=100)
     p.add_argument("--grpc-share", type=float, default=0.5, help="share of UEs over gRPC")
     p.add_argument("--rate", type=float, default=10.0)
