@@ -26,7 +26,6 @@ from radarmap.service.validation import (
     check_device_id,
     parse_and_validate,
     phd_config_from_proto,
-    validate_batch,
 )
 from radarmap_client.v1 import mapping_service_pb2 as pb
 from radarmap_client.v1 import mapping_service_pb2_grpc as pb_grpc
@@ -115,6 +114,9 @@ class MappingServicer(pb_grpc.MappingServiceServicer):
         )
 
     async def StreamBatches(self, request_iterator, context):
+        """Each request is a StreamBatchesRequest's bytes (:func:`add_mapping_service`; a
+        message is serialized): its batches are sliced out (:func:`split_stream_request`),
+        validated straight from their bytes and logged as they came, as in PushBatch."""
         accepted = duplicates = created = 0
         index = 0
         tickets: dict[int, tuple[int, int]] = {}  # shard -> highest ticket
@@ -122,11 +124,22 @@ class MappingServicer(pb_grpc.MappingServiceServicer):
         accept = self.core.accept
         try:
             async for message in request_iterator:
-                for raw in message.batches:
-                    result = accept(
-                        validate_batch(raw, f"batches[{index}]", max_det),
-                        raw=raw.SerializeToString,
-                    )
+                if not isinstance(message, bytes):
+                    message = message.SerializeToString()
+                try:
+                    raws = split_stream_request(message)
+                except DecodeError as exc:
+                    raise ValidationError(
+                        f"batches[{index}]", f"not a StreamBatchesRequest ({exc})"
+                    ) from None
+                for raw in raws:
+                    path = f"batches[{index}]"
+                    try:
+                        batch = parse_and_validate(raw, path, max_det)
+                    except DecodeError as exc:
+                        raise ValidationError(path, f"not a DetectionBatch ({exc})") from None
+                    await self._allow(context, "StreamBatches", batch.device_id)
+                    result = accept(batch, raw=raw)
                     index += 1
                     if result.duplicate:
                         duplicates += 1
@@ -213,6 +226,24 @@ class MappingServicer(pb_grpc.MappingServiceServicer):
         return pb.GetServiceStatsResponse(stats=self.core.stats_proto())
 
 
+def _field1_entry(data: bytes, pos: int) -> tuple[int, int] | None:
+    """The bounds (start, end) of the length-delimited field 1 (tag 0x0a) at ``data[pos]``;
+    None when another field, or a truncated or over-long length, is there."""
+    if data[pos : pos + 1] != b"\x0a":
+        return None
+    length, pos = 0, pos + 1
+    for shift in range(0, 35, 7):  # a length fits a 5-byte varint
+        if pos >= len(data):
+            return None
+        byte = data[pos]
+        pos += 1
+        length |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            end = pos + length
+            return (pos, end) if end <= len(data) else None
+    return None
+
+
 def split_push_request(data: bytes) -> tuple[bytes, bool]:
     """The serialized DetectionBatch and ``wait_for_step`` of a serialized PushBatchRequest.
 
@@ -221,23 +252,35 @@ def split_push_request(data: bytes) -> tuple[bytes, bool]:
     a slice of the request. Any other layout (unknown fields, field 1 twice, which protobuf
     merges, a truncated length) is parsed in full. Raises DecodeError.
     """
-    if data[:1] == b"\x0a":
-        length, pos = 0, 1
-        for shift in range(0, 35, 7):  # a length fits a 5-byte varint
-            if pos >= len(data):
-                break
-            byte = data[pos]
-            pos += 1
-            length |= (byte & 0x7F) << shift
-            if byte < 0x80:
-                end = pos + length
-                tail = data[end:]
-                if end <= len(data) and tail in (b"", b"\x10\x00", b"\x10\x01"):
-                    return data[pos:end], tail == b"\x10\x01"
-                break
+    bounds = _field1_entry(data, 0)
+    if bounds is not None:
+        start, end = bounds
+        tail = data[end:]
+        if tail in (b"", b"\x10\x00", b"\x10\x01"):
+            return data[start:end], tail == b"\x10\x01"
     request = pb.PushBatchRequest.FromString(data)
     return request.batch.SerializeToString(), request.wait_for_step
 
+
+def split_stream_request(data: bytes) -> list[bytes]:
+    """The serialized DetectionBatches of a serialized StreamBatchesRequest, in order.
+
+    Fast path: the request is nothing but ``batches`` entries (field 1, repeated), each a
+    slice of the request. Any other layout (unknown fields, a truncated length) is parsed in
+    full and its batches serialized again. Raises DecodeError.
+    """
+    out, pos = [], 0
+    while pos < len(data):
+        bounds = _field1_entry(data, pos)
+        if bounds is None:
+            request = pb.StreamBatchesRequest.FromString(data)
+            return [batch.SerializeToString() for batch in request.batches]
+        out.append(data[bounds[0] : bounds[1]])
+        pos = bounds[1]
+    return out
+
+
+_RAW_REQUESTS = ("PushBatch", "StreamBatches")  # handlers that take the request's bytes
 
 _HANDLER_KINDS = {  # (client streaming, server streaming) -> grpc's handler constructor
     (False, False): grpc.unary_unary_rpc_method_handler,
@@ -249,8 +292,8 @@ _HANDLER_KINDS = {  # (client streaming, server streaming) -> grpc's handler con
 
 def method_handlers(servicer: MappingServicer) -> dict[str, grpc.RpcMethodHandler]:
     """The MappingService's method table, from the proto's service descriptor as
-    ``mapping_service_pb2_grpc`` builds it, except that PushBatch has no request deserializer
-    (its handler takes the request's bytes)."""
+    ``mapping_service_pb2_grpc`` builds it, except that PushBatch and StreamBatches have no
+    request deserializer (their handlers take the requests' bytes)."""
     table = {}
     for method in pb.DESCRIPTOR.services_by_name["MappingService"].methods:
         request = getattr(pb, method.input_type.name)
@@ -258,7 +301,7 @@ def method_handlers(servicer: MappingServicer) -> dict[str, grpc.RpcMethodHandle
         kind = _HANDLER_KINDS[(method.client_streaming, method.server_streaming)]
         table[method.name] = kind(
             getattr(servicer, method.name),
-            None if method.name == "PushBatch" else request.FromString,
+            None if method.name in _RAW_REQUESTS else request.FromString,
             response.SerializeToString,
         )
     return table

@@ -10,8 +10,6 @@ without, on loopback) and warns when the address is exposed.
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
-
 import grpc
 
 from radarmap.service.auth import (
@@ -27,8 +25,8 @@ from radarmap.service.grpc_api import MappingServicer
 
 
 class SecureMappingServicer(MappingServicer):
-    """MappingServicer that authorises each request (and each streamed batch; PushBatch's
-    batch once it is decoded, in the plain servicer's handler)."""
+    """MappingServicer that authorises each request (PushBatch's batch and each streamed batch
+    once it is decoded, through the plain servicer's ``_allow`` hook)."""
 
     def __init__(self, core: MappingCore, authorizer: Authorizer) -> None:
         super().__init__(core)
@@ -46,15 +44,6 @@ class SecureMappingServicer(MappingServicer):
     async def CreateDevice(self, request, context):
         await self._allow(context, "CreateDevice", request.device_id)
         return await super().CreateDevice(request, context)
-
-    async def StreamBatches(self, request_iterator, context):
-        async def checked() -> AsyncIterator:
-            async for message in request_iterator:
-                for raw in message.batches:
-                    await self._allow(context, "StreamBatches", raw.device_id)
-                yield message
-
-        return await super().StreamBatches(checked(), context)
 
     async def GetMap(self, request, context):
         await self._allow(context, "GetMap", request.device_id)

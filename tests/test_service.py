@@ -510,6 +510,35 @@ def test_push_request_split_refuses_truncated_bytes():
             split_push_request(cut)
 
 
+@pytest.mark.parametrize(
+    "request_bytes",
+    [
+        lambda bs: pb.StreamBatchesRequest(batches=bs).SerializeToString(),  # fast path
+        lambda bs: pb.StreamBatchesRequest().SerializeToString(),  # no batches
+        lambda bs: pb.StreamBatchesRequest(batches=bs).SerializeToString() + b"\x18\x07",
+        lambda bs: b"\x18\x07" + pb.StreamBatchesRequest(batches=bs).SerializeToString(),
+    ],
+)
+def test_stream_request_split_equals_the_full_parse(request_bytes):
+    from radarmap.service.grpc_api import split_stream_request
+
+    data = request_bytes([batch("split-dev", k) for k in (3, 4, 5)])
+    want = list(pb.StreamBatchesRequest.FromString(data).batches)
+    got = [types_pb2.DetectionBatch.FromString(raw) for raw in split_stream_request(data)]
+    assert got == want
+
+
+def test_stream_request_split_refuses_truncated_bytes():
+    from google.protobuf.message import DecodeError
+
+    from radarmap.service.grpc_api import split_stream_request
+
+    data = pb.StreamBatchesRequest(batches=[batch("split-dev", 1)] * 2).SerializeToString()
+    for cut in (data[:1], data[:-1], data + b"\x0a\xff\xff\xff\xff\xff"):
+        with pytest.raises(DecodeError):
+            split_stream_request(cut)
+
+
 def test_method_table_serves_every_rpc_of_the_proto(service):
     from radarmap.service.grpc_api import MappingServicer, method_handlers
 
@@ -522,7 +551,7 @@ def test_method_table_serves_every_rpc_of_the_proto(service):
             m.client_streaming,
             m.server_streaming,
         )
-        if m.name != "PushBatch":  # the one taking its request's bytes
+        if m.name not in ("PushBatch", "StreamBatches"):  # these take their requests' bytes
             assert handler.request_deserializer.__self__.DESCRIPTOR is m.input_type
 
 
@@ -571,6 +600,30 @@ def test_push_of_malformed_bytes_is_invalid_argument(service, client):
             assert "batch" in info.value.details()
         assert push(good, timeout=10).seq == 1
     assert client.push(batch("raw-dev", 2), wait_for_step=True).applied
+
+
+def test_stream_of_malformed_bytes_is_invalid_argument(service, client):
+    """StreamBatches decodes its requests itself: a message that is no StreamBatchesRequest,
+    or holds bytes that are no DetectionBatch, ends the stream with INVALID_ARGUMENT naming the
+    batch; the batches before it were accepted, and the device goes on."""
+    with grpc.insecure_channel(service.target) as channel:
+        stream = channel.stream_unary(
+            "/radarmap.v1.MappingService/StreamBatches",
+            request_serializer=None,
+            response_deserializer=pb.StreamBatchesResponse.FromString,
+        )
+        good = pb.StreamBatchesRequest(batches=[batch("raw-stream-dev", 1)]).SerializeToString()
+        for bad, path in (
+            (b"\x0a\x05\xff\xff", "batches[1]"),  # a truncated entry
+            (b"\x0a\x03\xff\xff\xff", "batches[1]"),  # an entry that is no DetectionBatch
+        ):
+            with pytest.raises(grpc.RpcError) as info:
+                stream(iter([good, bad]), timeout=10)
+            assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert info.value.details().startswith(path)
+            assert "the 1 batches before it were accepted" in info.value.details()
+    assert client.push(batch("raw-stream-dev", 2), wait_for_step=True).applied
+    assert client.get_map("raw-stream-dev").last_seq == 2
 
 
 def test_latency_histogram_quantiles():
