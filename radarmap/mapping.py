@@ -176,7 +176,10 @@ def extract_landmarks_many(
 
 def _run_starts(sorted_keys: np.ndarray) -> np.ndarray:
     """The mask of the first row of each run of equal keys (``sorted_keys`` grouped)."""
-    return np.r_[True, sorted_keys[1:] != sorted_keys[:-1]][: len(sorted_keys)]
+    starts = np.empty(len(sorted_keys), dtype=bool)  # not np.r_: ~15 us of Python per call
+    starts[:1] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=starts[1:])
+    return starts
 
 
 def extract_landmark_table(
