@@ -5,15 +5,18 @@
 
 N simulated UEs, a share of them (``--grpc-share``, default half) over gRPC and the rest over
 Zenoh, stream for a bounded time against a service with durable state (``--state-dir``, default
-a fresh temporary directory; fsync ``interval``) and the vectorized backend. The service runs
-in this process (as in bench_service.py); each load generator runs in its own process (spawn):
-the Zenoh one is bench_service's ``_zenoh_load`` (one reliable BLOCK publisher per UE), the
-gRPC one sends one unary PushBatch per batch on the same schedule and retries a refused batch
-(RESOURCE_EXHAUSTED / UNAVAILABLE / DEADLINE_EXCEEDED) with the same seq after a back-off, so a
-refused batch is either acknowledged later or counted as not sent. Everything targets
-127.0.0.1 and stops after ``duration * rate`` batches per UE (gRPC UEs also at a deadline).
+a fresh temporary directory; fsync ``interval``) and the vectorized backend (``--backend``).
+The service runs in this process (as in bench_service.py), or with ``--partitions K`` as K
+processes, each serving the ids prefixed ``p{k}-`` with its state in ``STATE_DIR/p{k}``; each
+load generator runs in its own process (spawn): the Zenoh one is bench_service's
+``_zenoh_load`` (one reliable BLOCK publisher per UE), the gRPC one sends one unary PushBatch
+per batch on the same schedule (``--grpc-mode stream``: one StreamBatches call per
+``--stream-window`` batches) and retries a refused batch or window (RESOURCE_EXHAUSTED /
+UNAVAILABLE / DEADLINE_EXCEEDED) with the same seqs after a back-off, so a refused batch is
+either acknowledged later or counted as not sent. Everything targets 127.0.0.1 and stops after
+``duration * rate`` batches per UE (gRPC UEs also at a deadline).
 
-Every ``--sample-s`` seconds the service process's RSS (/proc/self/status VmRSS), its counters,
+Every ``--sample-s`` seconds the service processes' RSS (/proc/self/status VmRSS, summed), counters,
 its queue length, the state directory's size and the latency histogram are sampled. Reported:
 ingestion rate, publish-to-map latency p50/p90/p99/max (the service's histogram: UE batch
 timestamp -> device map updated), batches lost (Zenoh: published - applied - refused-and-counted;
