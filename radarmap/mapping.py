@@ -430,22 +430,24 @@ class OnlineMap:
     ``min_track_samples`` steps up to k; its type is chosen by :func:`choose_type` from the
     summed type weights and the bearing spread of those steps.
 
-    The per-birth counters live in slot arrays, vectorised over the births of a step (a
-    service updates thousands of these per second). A birth that has left the posterior never
-    returns (its components were pruned or merged into another lineage), so its slot is
-    recycled: memory stays bounded by the number of live births.
+    The per-birth counters live in two arrays, vectorised over the births of a step (a
+    service updates thousands of these per second): the live birth ids, sorted, and one
+    ``(L, 6)`` float64 row per birth (columns :data:`_COLUMNS`: samples, exact as a float; the
+    summed weight of each type; the first bearing, NaN before the first sample; the lowest and
+    highest bearing relative to it), so that many maps concatenate and split in two copies
+    each. A birth that has left the posterior never returns (its components were pruned or
+    merged into another lineage), so its row is dropped: memory stays bounded by the number of
+    live births.
     """
 
     _FIELDS = ("birth_id", "samples", "type_weight", "reference_rad", "low_rad", "high_rad")
+    _SAMPLES, _TYPE_WEIGHT, _REFERENCE, _LOW, _HIGH = 0, slice(1, 3), 3, 4, 5
+    _COLUMNS = 6
 
     def __init__(self, config: PhdConfig | None = None) -> None:
         self.config = config or PhdConfig()
         self._births = np.zeros(0, dtype=np.int64)  # live birth ids, sorted
-        self._samples = np.zeros(0, dtype=np.int64)
-        self._type_weight = np.zeros((0, len(LandmarkType)))
-        self._reference = np.zeros(0)  # first bearing, NaN before the first sample
-        self._low = np.zeros(0)
-        self._high = np.zeros(0)
+        self._counters = np.zeros((0, self._COLUMNS))
 
     def update(self, est: LandmarkEstimates) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Add one step; return the shown landmarks: positions (L, 2), types (L,), birth ids."""
@@ -509,19 +511,16 @@ class OnlineMap:
         else:  # any other order (e.g. a selection in another order): sort
             births, first, inverse = np.unique(row_key, return_index=True, return_inverse=True)
             order = np.argsort(keys, kind="stable")
-        samples = np.zeros(len(births), dtype=np.int64)
-        type_weight = np.zeros((len(births), len(LandmarkType)))
-        reference = np.full(len(births), np.nan)  # first bearing, NaN before the first sample
-        low, high = np.zeros(len(births)), np.zeros(len(births))
+        counters = np.zeros((len(births), OnlineMap._COLUMNS))
+        counters[:, OnlineMap._REFERENCE] = np.nan  # no bearing before the first sample
         if len(live):
             pos = np.minimum(np.searchsorted(live_key, births), len(live) - 1)
             known = live_key[pos] == births
-            src = pos[known]
-            samples[known] = np.concatenate([m._samples for m in maps])[src]
-            type_weight[known] = np.concatenate([m._type_weight for m in maps])[src]
-            reference[known] = np.concatenate([m._reference for m in maps])[src]
-            low[known] = np.concatenate([m._low for m in maps])[src]
-            high[known] = np.concatenate([m._high for m in maps])[src]
+            counters[known] = np.concatenate([m._counters for m in maps])[pos[known]]
+        samples = counters[:, OnlineMap._SAMPLES]  # views: updated in place
+        type_weight = counters[:, OnlineMap._TYPE_WEIGHT]
+        reference = counters[:, OnlineMap._REFERENCE]
+        low, high = counters[:, OnlineMap._LOW], counters[:, OnlineMap._HIGH]
 
         weights, types, xy = table.weights, table.types.astype(np.intp), table.xy
         mass = np.bincount(inverse, weights=weights, minlength=len(births))
@@ -552,16 +551,14 @@ class OnlineMap:
         birth_bounds = np.searchsorted(births // span, np.arange(n_maps + 1)).tolist()
         ids = births - np.repeat(np.arange(n_maps) * span, np.diff(birth_bounds))
         for m, lo, hi in zip(maps, birth_bounds[:-1], birth_bounds[1:], strict=True):
-            m._births = ids[lo:hi].copy()
-            m._samples, m._type_weight = samples[lo:hi].copy(), type_weight[lo:hi].copy()
-            m._reference, m._low = reference[lo:hi].copy(), low[lo:hi].copy()
-            m._high = high[lo:hi].copy()
+            m._births, m._counters = ids[lo:hi].copy(), counters[lo:hi].copy()
         return row_present, rows
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The counters as plain arrays (for snapshots), keyed by :attr:`_FIELDS`."""
-        values = (self._births, self._samples, self._type_weight, self._reference, self._low,
-                  self._high)  # fmt: skip
+        c = self._counters
+        values = (self._births, c[:, self._SAMPLES].astype(np.int64), c[:, self._TYPE_WEIGHT],
+                  c[:, self._REFERENCE], c[:, self._LOW], c[:, self._HIGH])  # fmt: skip
         return {name: value.copy() for name, value in zip(self._FIELDS, values, strict=True)}
 
     @classmethod
@@ -569,11 +566,13 @@ class OnlineMap:
         """An OnlineMap with the counters of :meth:`to_arrays`."""
         online = cls(config)
         online._births = np.asarray(arrays["birth_id"], dtype=np.int64)
-        online._samples = np.asarray(arrays["samples"], dtype=np.int64)
-        online._type_weight = np.asarray(arrays["type_weight"], dtype=np.float64).reshape(
+        counters = np.zeros((len(online._births), cls._COLUMNS))
+        counters[:, cls._SAMPLES] = np.asarray(arrays["samples"], dtype=np.int64)
+        counters[:, cls._TYPE_WEIGHT] = np.asarray(arrays["type_weight"], np.float64).reshape(
             -1, len(LandmarkType)
         )
-        online._reference = np.asarray(arrays["reference_rad"], dtype=np.float64)
-        online._low = np.asarray(arrays["low_rad"], dtype=np.float64)
-        online._high = np.asarray(arrays["high_rad"], dtype=np.float64)
+        counters[:, cls._REFERENCE] = np.asarray(arrays["reference_rad"], dtype=np.float64)
+        counters[:, cls._LOW] = np.asarray(arrays["low_rad"], dtype=np.float64)
+        counters[:, cls._HIGH] = np.asarray(arrays["high_rad"], dtype=np.float64)
+        online._counters = counters
         return online
