@@ -165,6 +165,10 @@ class RadarmapClient:
     ) -> pb.StreamBatchesResponse:
         """Send batches over one client stream, ``per_message`` batches per stream message.
 
+        A message is sent once ``per_message`` batches are collected: for a live UE whose
+        batches come from a generator as they are measured, pass ``per_message=1`` (each is
+        sent when produced) and end the stream every few batches, since the reply that
+        acknowledges them (after they are durable) comes when the stream ends.
         Retried on UNAVAILABLE only when ``batches`` is a list or tuple (re-sent whole: the
         service skips the seqs it already has as duplicates).
         """
