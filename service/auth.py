@@ -38,9 +38,12 @@ from typing import Any
 
 import grpc
 
+from radarmap.service.grpc_api import SERVICE_NAME
+
 log = logging.getLogger("radarmap.service.auth")
 
-SERVICE = "/radarmap.v1.MappingService/"
+SERVICE = f"/{SERVICE_NAME}/"
+"""The MappingService's method path prefix (its name from the proto's descriptor)."""
 DEVICE_METHODS = frozenset(
     SERVICE + m for m in ("PushBatch", "StreamBatches", "GetMap", "WatchMap")
 )
