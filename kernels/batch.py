@@ -45,15 +45,23 @@ def _empty(n: int, dtype: type, device: str) -> wp.array:
 
 def _offsets(counts: wp.array) -> wp.array:
     """[0, cumsum(counts)] on the device (length B + 1)."""
-    out = _empty(counts.shape[0] + 1, wp.int32, counts.device)
-    out[:1].zero_()
+    out = wp.zeros(counts.shape[0] + 1, dtype=wp.int32, device=counts.device)
     if counts.shape[0] > 0:
         wp.utils.array_scan(counts, out[1:], inclusive=True)
     return out
 
 
+def _host_rows(a: wp.array, n: int) -> np.ndarray:
+    """The first n rows of a device array on the host. On the CPU device ``numpy()`` is a
+    view, and slicing it is ~4x cheaper than slicing the Warp array (a new Warp array, ~16
+    us); on CUDA only the n rows are copied."""
+    return a.numpy()[:n] if a.device.is_cpu else a[:n].numpy()
+
+
 def _last(offsets: wp.array) -> int:
     """The last entry of an offsets array (a device-to-host read: synchronises)."""
+    if offsets.device.is_cpu:
+        return int(offsets.numpy()[-1])  # a view: no copy, no Warp slice
     return int(offsets[offsets.shape[0] - 1 :].numpy()[0])
 
 
@@ -113,11 +121,11 @@ class Mixtures:
         offsets = self.offsets.numpy().astype(np.int64)
         n = int(offsets[-1])
         flat = GaussianMixture(
-            weights=self.weights[:n].numpy(),
-            means=self.means[:n].numpy().reshape(-1, 2),
-            covs=self.covs[:n].numpy().reshape(-1, 2, 2),
-            types=self.types[:n].numpy().astype(np.int8),
-            birth_ids=self.birth_ids[:n].numpy(),
+            weights=_host_rows(self.weights, n),
+            means=_host_rows(self.means, n).reshape(-1, 2),
+            covs=_host_rows(self.covs, n).reshape(-1, 2, 2),
+            types=_host_rows(self.types, n).astype(np.int8),
+            birth_ids=_host_rows(self.birth_ids, n),
         )
         return flat, offsets
 
