@@ -341,13 +341,15 @@ def partitioned_id(device_id: str, i: int, partitions: int) -> str:
     return device_id if partitions == 1 else f"p{i % partitions}-{device_id}"
 
 
-def _start_services(stack: contextlib.ExitStack, ctx, cfgs: list, backend: str) -> list:
+def _start_services(
+    stack: contextlib.ExitStack, ctx, cfgs: list, backend: str, probe_class: type = _CoreProbe
+) -> list:
     """One probe per service: in this process for one (its threads' CPU reported by name),
     else one process each."""
     if len(cfgs) == 1:
         svc = stack.enter_context(ServiceThread(cfgs[0], _factory(backend)))
-        return [_CoreProbe(svc.core, svc.target)]
-    return [stack.enter_context(_PartitionProcess(ctx, c, backend)) for c in cfgs]
+        return [probe_class(svc.core, svc.target)]
+    return [stack.enter_context(_PartitionProcess(ctx, c, backend, probe_class)) for c in cfgs]
 
 
 def _service_config(args, k: int, **transport) -> ServiceConfig:

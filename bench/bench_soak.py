@@ -48,6 +48,7 @@ import bench_service as bs  # the generator and helpers of bench_service.py
 
 from radarmap.service.config import ServiceConfig
 from radarmap.service.core import LatencyHistogram
+from radarmap.service.grpc_api import SERVICE_NAME
 from radarmap.service.server import ServiceThread
 
 GRPC_PREFIX = "grpc"  # gRPC UEs' device ids: grpc-0000 ... (Zenoh UEs: ue-0000 ...)
@@ -87,9 +88,7 @@ def _grpc_soak_load(
 
     async def main() -> dict:
         channels = [[grpc.aio.insecure_channel(t) for _ in range(4)] for t in targets]
-        method = "/radarmap.v1.MappingService/" + (
-            "PushBatch" if mode == "unary" else "StreamBatches"
-        )
+        method = f"/{SERVICE_NAME}/" + ("PushBatch" if mode == "unary" else "StreamBatches")
         make = "unary_unary" if mode == "unary" else "stream_unary"
         reply_type = pb.PushBatchResponse if mode == "unary" else pb.StreamBatchesResponse
         calls = [
@@ -322,15 +321,6 @@ def _service_configs(args, state_dir: str) -> list[ServiceConfig]:
     ]
 
 
-def _start_probes(stack: contextlib.ExitStack, cfgs: list[ServiceConfig], backend: str) -> list:
-    """A SoakProbe per service: in this process for one, else one process each."""
-    if len(cfgs) == 1:
-        svc = stack.enter_context(ServiceThread(cfgs[0]))
-        return [SoakProbe(svc.core, svc.target)]
-    ctx = mp.get_context("spawn")
-    return [stack.enter_context(bs._PartitionProcess(ctx, c, backend, SoakProbe)) for c in cfgs]
-
-
 def run_soak(args) -> dict:
     n_grpc = round(args.devices * args.grpc_share)
     n_zenoh = args.devices - n_grpc
@@ -341,7 +331,7 @@ def run_soak(args) -> dict:
     ctx = mp.get_context("spawn")
     samples: list[dict] = []
     with contextlib.ExitStack() as stack:
-        probes = _start_probes(stack, cfgs, args.backend)
+        probes = bs._start_services(stack, ctx, cfgs, args.backend, SoakProbe)
         zq, gq, go = ctx.Queue(), ctx.Queue(), ctx.Event()
         procs = []
         if n_zenoh:
@@ -373,13 +363,16 @@ def run_soak(args) -> dict:
         zres = gres = None
         t_load_end = None
         drain_deadline = None
-        state: dict = {}
+
+        def read() -> tuple[dict, list[dict]]:
+            """Every service's sample, and their sums."""
+            parts = [p.call("sample") for p in probes]
+            return {k: sum(x[k] for x in parts) for k in parts[0]}, parts
 
         def sample() -> None:
-            nonlocal prev_counts, prev_applied, prev_t, state
+            nonlocal prev_counts, prev_applied, prev_t
             t = time.monotonic() - t0
-            parts = [p.call("sample") for p in probes]
-            state = {k: sum(x[k] for x in parts) for k in parts[0]}
+            state, parts = read()
             win = state["counts"] - prev_counts
             dt = max(t - prev_t, 1e-9)
             samples.append(
@@ -412,15 +405,16 @@ def run_soak(args) -> dict:
             if loaded and t_load_end is None:
                 t_load_end = time.monotonic() - t0
                 drain_deadline = time.monotonic() + args.drain_timeout
-            if time.monotonic() - t0 >= next_sample or t_load_end is not None:
-                if time.monotonic() - t0 >= next_sample:
-                    next_sample += args.sample_s
+            if time.monotonic() - t0 >= next_sample:
                 sample()
+                next_sample += args.sample_s
             if t_load_end is not None:
+                state, _ = read()
                 done = state["pending"] == 0 and state["applied"] >= state["accepted"]
                 if done or time.monotonic() > drain_deadline:
                     break
         drained_at = time.monotonic() - t0
+        sample()
         for p in procs:
             p.join(30)
         finals = [p.call("final") for p in probes]
