@@ -432,7 +432,7 @@ class OnlineMap:
 
     The per-birth counters live in two arrays, vectorised over the births of a step (a
     service updates thousands of these per second): the live birth ids, sorted, and one
-    ``(L, 6)`` float64 row per birth (columns :data:`_COLUMNS`: samples, exact as a float; the
+    float64 row of ``_COLUMNS`` per birth (samples, exact as a float; the
     summed weight of each type; the first bearing, NaN before the first sample; the lowest and
     highest bearing relative to it), so that many maps concatenate and split in two copies
     each. A birth that has left the posterior never returns (its components were pruned or
@@ -441,8 +441,10 @@ class OnlineMap:
     """
 
     _FIELDS = ("birth_id", "samples", "type_weight", "reference_rad", "low_rad", "high_rad")
-    _SAMPLES, _TYPE_WEIGHT, _REFERENCE, _LOW, _HIGH = 0, slice(1, 3), 3, 4, 5
-    _COLUMNS = 6
+    _SAMPLES = 0
+    _TYPE_WEIGHT = slice(1, 1 + len(LandmarkType))
+    _REFERENCE, _LOW, _HIGH = (1 + len(LandmarkType) + k for k in range(3))
+    _COLUMNS = 4 + len(LandmarkType)
 
     def __init__(self, config: PhdConfig | None = None) -> None:
         self.config = config or PhdConfig()
