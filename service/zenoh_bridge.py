@@ -235,17 +235,22 @@ class ZenohBridge:
 
     # -- ingestion -------------------------------------------------------------------------
     def _rx_main(self, handler: Any) -> None:
-        """rx thread: block for a sample (without the GIL), then take every queued one
-        (up to RX_BULK), decode and validate them, and hand the bulk to the loop."""
+        """rx thread: block for a sample (without the GIL), linger ``zenoh_rx_linger_ms`` for
+        more, then take every queued one (up to RX_BULK), decode and validate them, and hand
+        the bulk to the loop. Without the linger, samples spread in time arrive one per
+        bulk, and each costs a loop wake-up and a GIL hand-over of its own."""
         decode = self._decode
         try_recv = handler.try_recv
         inbox = self._inbox
+        linger_s = self.cfg.zenoh_rx_linger_ms / 1000.0
         while True:
             try:
                 sample = handler.recv()
             except Exception:  # ZError: the subscriber was undeclared and the queue is empty
                 return
             items = [decode(sample)]
+            if linger_s > 0:
+                time.sleep(linger_s)
             while len(items) < RX_BULK:
                 sample = try_recv()
                 if sample is None:

@@ -697,10 +697,13 @@ def test_map_publisher_every_update_in_order():
     assert published == list(range(1, 201))
 
 
-def test_config_accepts_the_vectorized_backend_and_checks_the_map_interval():
+def test_config_accepts_the_vectorized_backend_and_checks_the_zenoh_intervals():
     assert ServiceConfig(backend="vectorized").validate().backend == "vectorized"
     with pytest.raises(ValueError, match="zenoh_map_interval_ms"):
         ServiceConfig(zenoh_map_interval_ms=-1).validate()
+    with pytest.raises(ValueError, match="zenoh_rx_linger_ms"):
+        ServiceConfig(zenoh_rx_linger_ms=float("nan")).validate()
+    assert ServiceConfig(zenoh_rx_linger_ms=0).validate().zenoh_rx_linger_ms == 0
 
 
 def _online_map_via_service(backend, scans):
