@@ -51,7 +51,7 @@ class ServiceConfig:
     history_steps: int = 2000
     max_pending_per_device: int = 4096
     max_detections: int = 1024
-    batch_linger_ms: float = 2.0
+    batch_linger_ms: float = 10.0
     batch_min_devices: int = 64  # fewer ready devices: linger batch_linger_ms before a step
     max_batch_devices: int = 4096
     step_threads: int = 1  # >1: large steps in parallel chunks (numpy backends)
@@ -140,8 +140,10 @@ _HELP = {
     "history_steps": "per-device landmark history kept for post-processing (steps)",
     "max_pending_per_device": "accepted-but-unapplied batches per device before RESOURCE_EXHAUSTED",
     "max_detections": "maximum detections per batch",
-    "batch_linger_ms": "how long the step loop waits for more devices before a step while "
-    "fewer than --batch-min-devices are ready",
+    "batch_linger_ms": "at most how long the step loop waits for more devices before a step "
+    "while fewer than --batch-min-devices are ready (it starts once that many are): a step "
+    "has a fixed cost, so small steps cost more per device (10 ms instead of 2: unary gRPC "
+    "+25-35 %% batches/s, and 17 %% less service CPU at 300 Zenoh UEs for +8 ms p50 latency)",
     "batch_min_devices": "with this many devices ready, a step starts without lingering",
     "max_batch_devices": "maximum devices in one stepper call",
     "step_threads": "threads that step the devices of one large step in parallel chunks "

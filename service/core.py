@@ -6,9 +6,10 @@ pending batch from every device that has one (up to ``max_batch_devices``), grou
 filter config (one stepper per distinct config; with the default config that is ONE
 ``stepper.step`` call for all devices), and hands them to the worker. While a step runs, new
 batches keep arriving and form the next step. While fewer than ``batch_min_devices`` devices
-are ready, the loop lingers ``batch_linger_ms`` before a step so that more of them share it: a
-step has a fixed cost (~1 ms on the CPU machine) that only large steps amortise, so a loop that
-stepped every device as soon as it arrived would spend its time on that cost under load.
+are ready, the loop lingers up to ``batch_linger_ms`` before a step so that more of them share
+it: a step has a fixed cost (~1-2 ms on the CPU machine) that only large steps amortise, so a
+loop that stepped every device as soon as it arrived would spend its time on that cost under
+load.
 
 The worker's part is two stages on two threads: the *step* thread runs the filter (the Warp
 kernels release the GIL while they run), the *record* thread folds a stepped batch into the
@@ -60,6 +61,7 @@ RECENT_SEQS = 1024
 
 
 MIN_CHUNK_DEVICES = 32  # smaller groups step in one call: splitting costs more than it saves
+LINGER_SLICE_S = 0.001  # how often a lingering step loop looks at the ready devices
 
 
 class ServiceError(Exception):
@@ -645,12 +647,7 @@ class MappingCore:
                 self._wake.clear()
                 await self._wake.wait()
                 continue
-            if (
-                linger > 0
-                and not self._closing
-                and len(self._ready) < self.config.batch_min_devices
-            ):
-                await asyncio.sleep(linger)
+            await self._linger(linger)
             async with self._gate:
                 work = self._take()
                 if not work:
@@ -669,6 +666,19 @@ class MappingCore:
                 self._recording = loop.create_task(self._resolve(work, record))
                 if not self.config.pipeline_steps:
                     await self._finish_recording()
+
+    async def _linger(self, linger_s: float) -> None:
+        """Before a step: wait up to ``linger_s`` (in slices of LINGER_SLICE_S) while fewer
+        than ``batch_min_devices`` devices are ready. A step has a fixed cost (~1-2 ms of
+        launches and bookkeeping), so a step of a few devices costs several times more per
+        device than one of 64; starting at the threshold keeps a loaded service from waiting."""
+        deadline = time.monotonic() + linger_s
+        minimum = self.config.batch_min_devices
+        while not self._closing and len(self._ready) < minimum:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            await asyncio.sleep(min(left, LINGER_SLICE_S))
 
     async def _finish_recording(self) -> None:
         if self._recording is not None:

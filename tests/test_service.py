@@ -860,6 +860,42 @@ def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(scans, pi
         assert [r[0] for r in device.history] == [r[0] for r in alone.history]  # steps
 
 
+def test_the_step_loop_lingers_only_while_too_few_devices_are_ready(scans):
+    """batch_linger_ms bounds the wait for more devices: a step starts as soon as
+    batch_min_devices are ready (here long before the 60-s linger ends: the third device
+    arrives while the loop lingers), and with fewer it waits for the linger."""
+    import asyncio
+
+    from radarmap.filter.config import preset_config
+    from radarmap.service.core import MappingCore
+    from radarmap.service.validation import validate_batch
+
+    def applied_after(n_early: int, n_late: int, linger_ms: float) -> float:
+        cfg = ServiceConfig(backend="numpy", batch_linger_ms=linger_ms, batch_min_devices=3)
+        core = MappingCore(cfg, None, preset_config("paper"))
+        s = scans[0]
+        batches = [validate_batch(make_batch(f"l{i}", 1, s.ue_xy, s.detections))
+                   for i in range(n_early + n_late)]  # fmt: skip
+
+        async def main() -> float:
+            core.start()
+            t0 = time.monotonic()
+            futures = [core.accept(b, want_future=True).future for b in batches[:n_early]]
+            await asyncio.sleep(0.2)
+            futures += [core.accept(b, want_future=True).future for b in batches[n_early:]]
+            await asyncio.wait_for(asyncio.gather(*futures), 30)
+            waited = time.monotonic() - t0
+            await core.drain_and_stop()
+            return waited
+
+        waited = asyncio.run(main())
+        assert core.stats.applied == n_early + n_late and core.stats.stepper_calls == 1
+        return waited
+
+    assert applied_after(2, 1, linger_ms=60_000) < 30  # did not wait out the linger
+    assert applied_after(2, 0, linger_ms=600) >= 0.6  # fewer than the minimum: lingered
+
+
 def test_a_failing_stepper_fails_its_batches_and_the_loop_goes_on(scans):
     """A stepper that raises (a bug) fails the futures of the batches it was given; the step
     loop survives and applies the next ones."""
