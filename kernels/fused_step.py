@@ -46,6 +46,7 @@ from radarmap.kernels.phd_kernels import (
     i64,
     innovation,
     inverse22,
+    lowest_bit,
     mahalanobis2,
     mat22d,
     merge_row_word,
@@ -281,15 +282,14 @@ def _make_fused_step_kernel(one_lane: bool) -> wp.Kernel:
                     continue
                 for w in range(GATE_WORDS):
                     bits = gate_bits[k, w]
-                    if bits == wp.uint64(0):
-                        continue
-                    for j in range(64 * w, wp.min(64 * w + 64, M)):
-                        if bit_set(bits, j):
-                            denom[d0 + j] = denom[d0 + j] + detected_mass(
-                                detections[d0 + j], h_pred[k], S_inv[k], log_norm[k], w_pred[k],
-                                detection_probability,
-                            )  # fmt: skip
-                            det_gated[d0 + j] = 1
+                    while bits != wp.uint64(0):
+                        j = 64 * w + lowest_bit(bits)
+                        denom[d0 + j] = denom[d0 + j] + detected_mass(
+                            detections[d0 + j], h_pred[k], S_inv[k], log_norm[k], w_pred[k],
+                            detection_probability,
+                        )  # fmt: skip
+                        det_gated[d0 + j] = 1
+                        bits = bits & (bits - ONE)
             for j in range(M):
                 denom[d0 + j] = clutter + denom[d0 + j]
         elif ok:
@@ -352,8 +352,10 @@ def _make_fused_step_kernel(one_lane: bool) -> wp.Kernel:
                     h, _S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
                 pos = base + J + first_pair
                 P_post_inv = inverse22(P_post)
-                for j in range(M):
-                    if bit_set(gate_bits[k, j // 64], j):
+                for w in range(GATE_WORDS):
+                    bits = gate_bits[k, w]
+                    while bits != wp.uint64(0):  # the gated detections j, ascending
+                        j = 64 * w + lowest_bit(bits)
                         nu = innovation(detections[d0 + j], h)
                         q = wp.exp(ln - f64(0.5) * mahalanobis2(nu, Si))
                         cw[pos] = detection_probability * wi * q / denom[d0 + j]
@@ -363,6 +365,7 @@ def _make_fused_step_kernel(one_lane: bool) -> wp.Kernel:
                         ctype[pos] = types[k]
                         cbid[pos] = birth_ids[k]
                         pos = pos + 1
+                        bits = bits & (bits - ONE)
         barrier()
 
         # 4. prune and sort by weight, stable, descending (prune_rank_kernel): sorted_cand holds

@@ -622,9 +622,11 @@ def bit_set(word: wp.uint64, c: int) -> bool:
 
 
 @wp.func
-def is_member(rows: wp.array2d(dtype=wp.uint64), row: int, c: int) -> bool:
-    """Whether bit c of a merge row is set."""
-    return bit_set(rows[row, c // 64], c)
+def lowest_bit(word: wp.uint64) -> int:
+    """The index of the lowest set bit of a nonzero word (its trailing zeros counted); a loop
+    ``while word: c = lowest_bit(word); ...; word = word & (word - ONE)`` visits the set bits
+    in ascending order, skipping the clear ones."""
+    return wp.bit_count((word & (wp.uint64(0) - word)) - ONE)
 
 
 @wp.func
@@ -838,20 +840,27 @@ def cluster_moments(
     rows[row]) in weight order, summed as in reduce_kernel: w = sum w_i,
     m = sum w_i m_i / w, P = sum w_i (P_i + (m - m_i)(m - m_i)^T) / w; sorted position c is
     candidate row sorted_cand[base + c] of cw, cm, cP."""
-    w = f64(0.0)
-    m = vec2d(f64(0.0), f64(0.0))
-    for c in range(a, n):
-        if c == a or is_member(rows, row, c):
-            ii = sorted_cand[base + c]
+    head = sorted_cand[base + a]
+    w = f64(0.0) + cw[head]
+    m = vec2d(f64(0.0), f64(0.0)) + cw[head] * cm[head]
+    n_words = (n + 63) // 64  # a member is a later sorted position c < n
+    for word in range(a // 64, n_words):
+        bits = rows[row, word]
+        while bits != wp.uint64(0):
+            ii = sorted_cand[base + 64 * word + lowest_bit(bits)]
             w = w + cw[ii]
             m = m + cw[ii] * cm[ii]
+            bits = bits & (bits - ONE)
     m = m / w
-    P = mat22d(f64(0.0), f64(0.0), f64(0.0), f64(0.0))
-    for c in range(a, n):
-        if c == a or is_member(rows, row, c):
-            ii = sorted_cand[base + c]
+    s = cm[head] - m
+    P = mat22d(f64(0.0), f64(0.0), f64(0.0), f64(0.0)) + cw[head] * (cP[head] + wp.outer(s, s))
+    for word in range(a // 64, n_words):
+        bits = rows[row, word]
+        while bits != wp.uint64(0):
+            ii = sorted_cand[base + 64 * word + lowest_bit(bits)]
             s = cm[ii] - m
             P = P + cw[ii] * (cP[ii] + wp.outer(s, s))
+            bits = bits & (bits - ONE)
     return w, m, P / w
 
 
