@@ -624,7 +624,12 @@ def main() -> int:
         default=ServiceConfig.batch_min_devices,
         help="the service's batch_min_devices",
     )
-    p.add_argument("--pipeline", action="store_true", help="the service's pipeline_steps on")
+    p.add_argument(
+        "--pipeline",
+        action=argparse.BooleanOptionalAction,
+        default=ServiceConfig.pipeline_steps,
+        help="the service's pipeline_steps",
+    )
     p.add_argument(
         "--step-threads",
         type=int,

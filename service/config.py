@@ -55,7 +55,7 @@ class ServiceConfig:
     batch_min_devices: int = 64  # fewer ready devices: linger batch_linger_ms before a step
     max_batch_devices: int = 4096
     step_threads: int = 1  # >1: large steps in parallel chunks (numpy backends)
-    pipeline_steps: bool = False  # filter step k + 1 while step k is recorded
+    pipeline_steps: bool = True  # filter step k + 1 while step k is recorded
     shutdown_grace_s: float = 10.0
     log_level: str = "INFO"
     log_json: bool = True
@@ -150,9 +150,9 @@ _HELP = {
     "(numpy releases the GIL inside its array operations; on the 2-core CPU machine 2 threads "
     "measured slower than 1: the Python parts contend for the GIL)",
     "pipeline_steps": "filter the next step while the last one is recorded (the step and "
-    "record threads overlap; off: they take turns). On the 2-core CPU machine it delayed "
-    "saturation under Zenoh load on a slow host and cost 15-30 %% of the unary gRPC rate "
-    "(bench/RESULTS.md)",
+    "record threads overlap; --no-pipeline-steps: they take turns). On the 2-core CPU machine, "
+    "1 000 Zenoh UEs over two partitions: p99 58-85 ms with it, 168-185 ms without; unary gRPC "
+    "within the noise (bench/RESULTS.md)",
     "shutdown_grace_s": "on SIGTERM: grace period for in-flight RPCs",
     "log_level": "log level (DEBUG, INFO, WARNING, ...)",
     "log_json": "structured JSON logs on stderr (false: plain text)",

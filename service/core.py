@@ -13,10 +13,12 @@ load.
 
 The worker's part is two stages on two threads: the *step* thread runs the filter (the Warp
 kernels release the GIL while they run), the *record* thread folds a stepped batch into the
-devices' maps (landmark extraction, online maps, snapshots, map publication). They take turns,
-or with ``pipeline_steps`` overlap one step deep: while step k is recorded, step k + 1 is
-filtered; a device stepped in both keeps its order, since the record thread takes the steps
-one at a time, in order. A batch's future resolves once it is recorded.
+devices' maps (landmark extraction, online maps, snapshots, map publication). With
+``pipeline_steps`` (the default) a step of at least ``batch_min_devices`` devices overlaps
+one step deep: while step k is recorded, step k + 1 is filtered (smaller steps, and every
+step without it, take turns); a device stepped in both keeps its order, since the record
+thread takes the steps one at a time, in order. A batch's future resolves once it is
+recorded.
 :meth:`MappingCore.quiesced` runs a function when neither stage has work in flight (the
 durable snapshots need filter state and history of the same step).
 
@@ -664,7 +666,10 @@ class MappingCore:
                 await self._finish_recording()  # one step in the record stage at a time
                 record = loop.run_in_executor(self._record_executor, self._record, stepped)
                 self._recording = loop.create_task(self._resolve(work, record))
-                if not self.config.pipeline_steps:
+                # overlap only large steps with their record stage: small ones come from light
+                # or RPC-bound load, where the overlap buys no latency and its GIL contention
+                # slows the loop serving the RPCs (bench/RESULTS.md)
+                if not self.config.pipeline_steps or len(work) < self.config.batch_min_devices:
                     await self._finish_recording()
 
     async def _linger(self, linger_s: float) -> None:

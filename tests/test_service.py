@@ -799,13 +799,16 @@ def test_parallel_step_chunks_equal_stepping_each_device_alone(scans):
             np.testing.assert_allclose(oc[name], oa[name], rtol=1e-9, atol=1e-12)
 
 
-@pytest.mark.parametrize("pipeline", [True, False])
-def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(scans, pipeline):
+@pytest.mark.parametrize(("pipeline", "min_devices"), [(True, 1), (False, 1), (True, 64)])
+def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(
+    scans, pipeline, min_devices
+):
     """The step thread filters step k + 1 while the record thread records step k (with
-    ``pipeline_steps``; without, one step at a time). Every device ends with the map of
-    stepping its batches in seq order, and a function run through ``quiesced`` always sees
-    each device's filter and recorded snapshot at the same step (a capture on the step thread
-    alone would see the filter one step ahead)."""
+    ``pipeline_steps``, for steps of at least ``batch_min_devices`` devices; otherwise one
+    step at a time). Every device ends with the map of stepping its batches in seq order, and
+    a function run through ``quiesced`` always sees each device's filter and recorded
+    snapshot at the same step (a capture on the step thread alone would see the filter one
+    step ahead)."""
     import asyncio
 
     from radarmap.filter import NumpyBatchStepper
@@ -815,11 +818,26 @@ def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(scans, pi
 
     config = preset_config("paper")
     n_devices, n_steps = 6, 20
-    service_config = ServiceConfig(backend="numpy", batch_linger_ms=0, pipeline_steps=pipeline)
+    service_config = ServiceConfig(
+        backend="numpy", batch_linger_ms=0, batch_min_devices=min_devices, pipeline_steps=pipeline
+    )
     core = MappingCore(service_config, None, config)
     # the record stage is slowed so that it lags the step stage: the pipeline is exercised
+    spans: dict[str, list[tuple[float, float]]] = {"step": [], "record": []}
+
+    def timed(name: str, stage):
+        def run(arg):
+            t0 = time.monotonic()
+            try:
+                return stage(arg)
+            finally:
+                spans[name].append((t0, time.monotonic()))
+
+        return run
+
     record = core._record
-    core._record = lambda stepped: (time.sleep(0.01), record(stepped))[1]
+    core._record = timed("record", lambda stepped: (time.sleep(0.01), record(stepped))[1])
+    core._step = timed("step", core._step)
     ids = [f"p{i}" for i in range(n_devices)]
 
     def batches(i: int) -> list:
@@ -832,9 +850,10 @@ def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(scans, pi
         core.start()
         seen: list[tuple[int, int]] = []
         futures = []
-        for k in range(n_steps):
+        for k in range(0, n_steps, 2):  # two batches per device: two steps back to back
             for i in range(n_devices):
-                futures.append(core.accept(batches(i)[k], want_future=True).future)
+                for vb in batches(i)[k : k + 2]:
+                    futures.append(core.accept(vb, want_future=True).future)
             await asyncio.sleep(0.003)
             seen += await core.quiesced(
                 lambda: [(d.filter.steps, d.snapshot.steps) for d in core.devices.values()]
@@ -845,6 +864,10 @@ def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(scans, pi
 
     seen = asyncio.run(main())
     assert core.stats.applied == n_devices * n_steps
+    overlapped = any(
+        r0 < s1 and s0 < r1 for s0, s1 in spans["step"] for r0, r1 in spans["record"]
+    )
+    assert overlapped == (pipeline and n_devices >= min_devices)
     assert seen and all(f == s for f, s in seen), "a capture saw a step not yet recorded"
     assert any(0 < f < n_steps for f, _ in seen)  # captured mid-run, not only at the ends
     stepper = NumpyBatchStepper(config)
