@@ -864,9 +864,7 @@ def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(
 
     seen = asyncio.run(main())
     assert core.stats.applied == n_devices * n_steps
-    overlapped = any(
-        r0 < s1 and s0 < r1 for s0, s1 in spans["step"] for r0, r1 in spans["record"]
-    )
+    overlapped = any(r0 < s1 and s0 < r1 for s0, s1 in spans["step"] for r0, r1 in spans["record"])
     assert overlapped == (pipeline and n_devices >= min_devices)
     assert seen and all(f == s for f, s in seen), "a capture saw a step not yet recorded"
     assert any(0 < f < n_steps for f, _ in seen)  # captured mid-run, not only at the ends
