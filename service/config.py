@@ -90,19 +90,18 @@ class ServiceConfig:
         ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1")
-        if not self.zenoh_map_interval_ms >= 0:
-            raise ValueError("zenoh_map_interval_ms: must be >= 0")
-        if not self.zenoh_rx_linger_ms >= 0:
-            raise ValueError("zenoh_rx_linger_ms: must be >= 0")
+        for name in (
+            "zenoh_map_interval_ms",
+            "zenoh_rx_linger_ms",
+            "batch_linger_ms",
+            "shutdown_grace_s",
+            "fsync_interval_ms",
+        ):
+            if not getattr(self, name) >= 0:  # NaN fails too
+                raise ValueError(f"{name}: must be >= 0")
         DevicePartition(self.device_patterns)  # raises ValueError naming device_patterns
-        if not self.batch_linger_ms >= 0:
-            raise ValueError("batch_linger_ms: must be >= 0")
-        if not self.shutdown_grace_s >= 0:
-            raise ValueError("shutdown_grace_s: must be >= 0")
         if self.fsync not in FSYNC_POLICIES:
             raise ValueError(f"fsync: must be one of {FSYNC_POLICIES}, got {self.fsync!r}")
-        if not self.fsync_interval_ms >= 0:
-            raise ValueError("fsync_interval_ms: must be >= 0")
         if not self.snapshot_interval_s > 0:
             raise ValueError("snapshot_interval_s: must be > 0")
         for name in ("state_dir", "tokens_file", "tls_cert", "tls_key", "tls_client_ca"):
@@ -149,8 +148,9 @@ _HELP = {
     "step_threads": "threads that step the devices of one large step in parallel chunks "
     "(numpy releases the GIL inside its array operations; on the 2-core CPU machine 2 threads "
     "measured slower than 1: the Python parts contend for the GIL)",
-    "pipeline_steps": "filter the next step while the last one is recorded (the step and "
-    "record threads overlap; --no-pipeline-steps: they take turns). On the 2-core CPU machine, "
+    "pipeline_steps": "filter the next step while the last one is recorded, for steps of at "
+    "least --batch-min-devices devices (the step and record threads overlap; smaller steps, and "
+    "every step with --no-pipeline-steps, take turns). On the 2-core CPU machine, "
     "1 000 Zenoh UEs over two partitions: p99 58-85 ms with it, 168-185 ms without; unary gRPC "
     "within the noise (bench/RESULTS.md)",
     "shutdown_grace_s": "on SIGTERM: grace period for in-flight RPCs",

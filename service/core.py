@@ -639,7 +639,6 @@ class MappingCore:
     # -- the step loop -------------------------------------------------------------------
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
-        linger = self.config.batch_linger_ms / 1000.0
         assert self._wake is not None and self._gate is not None
         while True:
             if not self._ready:
@@ -649,7 +648,7 @@ class MappingCore:
                 self._wake.clear()
                 await self._wake.wait()
                 continue
-            await self._linger(linger)
+            await self._linger()
             async with self._gate:
                 work = self._take()
                 if not work:
@@ -672,12 +671,12 @@ class MappingCore:
                 if not self.config.pipeline_steps or len(work) < self.config.batch_min_devices:
                     await self._finish_recording()
 
-    async def _linger(self, linger_s: float) -> None:
-        """Before a step: wait up to ``linger_s`` (in slices of LINGER_SLICE_S) while fewer
-        than ``batch_min_devices`` devices are ready. A step has a fixed cost (~1-2 ms of
+    async def _linger(self) -> None:
+        """Before a step: wait up to ``batch_linger_ms`` (in slices of LINGER_SLICE_S) while
+        fewer than ``batch_min_devices`` devices are ready. A step has a fixed cost (~1-2 ms of
         launches and bookkeeping), so a step of a few devices costs several times more per
         device than one of 64; starting at the threshold keeps a loaded service from waiting."""
-        deadline = time.monotonic() + linger_s
+        deadline = time.monotonic() + self.config.batch_linger_ms / 1000.0
         minimum = self.config.batch_min_devices
         while not self._closing and len(self._ready) < minimum:
             left = deadline - time.monotonic()
