@@ -16,7 +16,8 @@ downloads list[StepResult]); "warp-device" = DeviceMixtureBatch.step with inputs
 the device (the throughput path: the fused one-block-per-UE kernel of
 radarmap.kernels.fused_step); "warp-device-multi" = the same with ``fused=False`` (the
 multi-launch step, one kernel per stage). On CUDA the fused kernel's lanes per UE are also
-swept at B = 10 000, and one such step is split by kernel with Warp's CUDA activity timer.
+swept at B = 10 000, one such step is split by kernel with Warp's CUDA activity timer, and the
+fused kernel is timed by its register cap per thread (fused_step.CUDA_MAX_REGISTERS).
 """
 
 import argparse
@@ -36,7 +37,7 @@ from radarmap.filter.config import PhdConfig  # noqa: E402
 from radarmap.filter.phd import FilterState, NumpyBatchStepper  # noqa: E402
 from radarmap.filter.vectorized import VectorizedBatchStepper  # noqa: E402
 from radarmap.kernels import batch as kb  # noqa: E402
-from radarmap.kernels import synthetic  # noqa: E402
+from radarmap.kernels import fused_step, synthetic  # noqa: E402
 
 H100_BANDWIDTH = 3.35e12  # bytes/s, H100 SXM HBM3
 BANDWIDTH = {"H100": H100_BANDWIDTH, "H200": 4.8e12}  # bytes/s by card name (H200: HBM3e)
@@ -161,6 +162,26 @@ def block_dim_sweep(device: str, repeats: int, block_dims=(32, 64, 128)) -> dict
             states, device=device, fused=True, block_dim=block_dim
         )
         out[block_dim] = median_time(lambda b: b.step(*args), batch0.copy, repeats, device)
+    return out
+
+
+def register_cap_sweep(
+    device: str, repeats: int, caps: tuple[int | None, ...] = (None, 56, 64, 72, 80, 96)
+) -> dict[str, float]:
+    """Device milliseconds of the fused kernel in one B = 10 000, J = 50, M = 30 step (32
+    lanes) by its register cap per thread (``None``: the compiler's choice), medians of
+    ``repeats``; each cap's kernel replaces the module's for the run, then it is restored."""
+    default = fused_step.fused_step_kernel
+    out = {}
+    try:
+        for cap in caps:
+            kernel = fused_step._make_fused_step_kernel(one_lane=False, cuda_max_registers=cap)
+            fused_step.fused_step_kernel = kernel
+            runs = [kernel_times(device, (32,))[32] for _ in range(repeats)]
+            fused = [next(v for k, v in r.items() if "fused_step" in k) for r in runs]
+            out[str(cap)] = statistics.median(fused)
+    finally:
+        fused_step.fused_step_kernel = default
     return out
 
 
@@ -306,7 +327,9 @@ def main() -> None:
     cpu_stages = {} if args.skip_cpu or args.quick else stage_profile(300, 50, 30, "cpu", 3)
     lanes = (32, 64) if args.quick else (32, 64, 128)
     sweeps = {d: block_dim_sweep(d, 5, lanes) for d in extra}
-    kernels_ms = {d: kernel_times(d) for d in extra if wp.get_device(d).is_cuda}
+    cuda = [d for d in extra if wp.get_device(d).is_cuda]
+    kernels_ms = {d: kernel_times(d) for d in cuda}
+    reg_caps = {d: register_cap_sweep(d, 3) for d in cuda}
 
     args.out.mkdir(parents=True, exist_ok=True)
     result = {
@@ -319,6 +342,7 @@ def main() -> None:
         "stage_s_cpu_B300": cpu_stages,
         "fused_block_dim_s_B10000": sweeps,
         "fused_kernel_ms_B10000": kernels_ms,
+        "fused_kernel_ms_by_register_cap_B10000": reg_caps,
     }
     (args.out / "bench_filter_step.json").write_text(json.dumps(result, indent=2))
 
@@ -356,6 +380,9 @@ def main() -> None:
         for block_dim, per_kernel in kernels_ms.get(d, {}).items():
             print(f"{d}: device time of one fused B=10000 step, {block_dim} lanes (ms):",
                   ", ".join(f"{k}: {t:.3f}" for k, t in per_kernel.items()))  # fmt: skip
+        if d in reg_caps:
+            print(f"{d}: fused kernel of one B=10000 step (32 lanes) by register cap (ms):",
+                  ", ".join(f"{k}: {t:.3f}" for k, t in reg_caps[d].items()))  # fmt: skip
     for d, per_stage in stages.items():
         total = sum(per_stage.values())
         print(f"\n{d}: stages of one B=10000, J=50, M=30 step (synchronised, {total * 1e3:.2f} ms)")

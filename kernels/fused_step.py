@@ -68,6 +68,9 @@ GATE_WORDS = wp.constant(_GATE_WORDS)  # 64-bit gate words per component
 MAX_DETECTIONS = wp.constant(64 * _GATE_WORDS)  # per UE: one gate bit per detection
 GATE_SCREEN_MARGIN = wp.constant(wp.float64(1.0 + 1e-6))  # see stage 1
 BLOCK_DIM_CUDA = 32  # lanes per UE on CUDA: best of 32-256 on an H100 without tiles (dc87a5b)
+# Registers per thread of the several-lane kernel (__maxnreg__): 72 made the B = 10 000 kernel
+# 7 % faster on an H100 than none (128 used) in bench_filter_step's sweep of 48-128
+CUDA_MAX_REGISTERS = 72
 
 
 @wp.func_native("WP_TILE_SYNC();")
@@ -93,15 +96,16 @@ def detected_mass(
     return detection_probability * w * wp.exp(log_norm - f64(0.5) * d2)
 
 
-def _make_fused_step_kernel(one_lane: bool) -> wp.Kernel:
-    """The fused step kernel for one lane per UE (``one_lane``: the CPU) or several (CUDA).
+def _make_fused_step_kernel(one_lane: bool, cuda_max_registers: int | None = None) -> wp.Kernel:
+    """The fused step kernel for one lane per UE (``one_lane``: the CPU) or several (CUDA);
+    ``cuda_max_registers`` caps the registers per thread on CUDA (``__maxnreg__``).
 
     One body, two kernels: the one-lane stages (range-sorted gating window, component-major
     denominators, stage 1's moments read back, running sums) are chosen at code generation
     (``wp.static``), so the several-lane kernel carries none of their code or registers.
     """
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False, module="unique", cuda_max_registers=cuda_max_registers)
     def fused_step_kernel(
         comp_off: wp.array(dtype=i32),
         weights: wp.array(dtype=f64),
@@ -478,7 +482,7 @@ def _make_fused_step_kernel(one_lane: bool) -> wp.Kernel:
     return fused_step_kernel
 
 
-fused_step_kernel = _make_fused_step_kernel(one_lane=False)  # several lanes per UE (CUDA)
+fused_step_kernel = _make_fused_step_kernel(one_lane=False, cuda_max_registers=CUDA_MAX_REGISTERS)
 fused_step_kernel_one_lane = _make_fused_step_kernel(one_lane=True)  # block_dim 1 (CPU)
 
 
