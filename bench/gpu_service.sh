@@ -23,10 +23,10 @@ python3 bench/bench_service.py zenoh --backend warp --devices 20 --rate 10 --dur
   > "$OUT/service_warmup.json" || exit 1
 # PARTITIONS="1 8": service processes sharing the card (bench_service.py --partitions)
 for K in ${PARTITIONS:-1}; do
-  for P in ${PIPELINE:-0}; do  # PIPELINE="0 1": both step loops (pipeline_steps off, on)
+  for P in ${PIPELINE:-1}; do  # PIPELINE="0 1": both step loops (pipeline_steps off, on)
     for N in ${DEVICES:-200 300 400 500 1000}; do
       G=$(( (N + 499) / 500 ))
-      FLAG=$([ "$P" = 1 ] && echo --pipeline)
+      FLAG=$([ "$P" = 1 ] && echo --pipeline || echo --no-pipeline)
       python3 bench/bench_service.py zenoh --backend warp --devices "$N" --rate 10 \
         --detections 30 --duration "$DURATION" --generators "$G" --linger-ms "$LINGER_MS" \
         --partitions "$K" --min-devices "$MIN_DEVICES" $FLAG \
