@@ -18,7 +18,9 @@ either acknowledged later or counted as not sent. Everything targets 127.0.0.1 a
 
 Every ``--sample-s`` seconds the service processes' RSS (/proc/self/status VmRSS, summed), counters,
 its queue length, the state directory's size and the latency histogram are sampled. Reported:
-ingestion rate, publish-to-map latency p50/p90/p99/max (the service's histogram: UE batch
+ingestion rate, the service's CPU per applied batch by thread name
+(``service_cpu_us_per_batch_by_thread``: each thread's CPU since its process started, start-up
+included), publish-to-map latency p50/p90/p99/max (the service's histogram: UE batch
 timestamp -> device map updated), batches lost (Zenoh: published - applied - refused-and-counted;
 gRPC: acknowledged - applied, per device), RSS first/last/max and its slope over the second
 half of the load ("flat": the fitted growth over that half is within max(3 residual std, 2 MiB)),
@@ -292,7 +294,19 @@ class SoakProbe:
             "grpc_rejected": s.grpc_rejected,
             "latency": s.latency.state(),
             "cpu_s": time.process_time(),
+            "threads_cpu_s": bs.thread_cpu(),
         }
+
+
+def cpu_per_batch_by_thread(finals: list[dict], applied: int) -> dict[str, float]:
+    """Each thread name's CPU (summed over the service processes, since their start) per
+    applied batch, in microseconds, largest first; names under 1 us left out."""
+    total: dict[str, float] = {}
+    for f in finals:
+        for name, cpu_s in f["threads_cpu_s"].items():
+            total[name] = total.get(name, 0.0) + cpu_s
+    per = {k: round(1e6 * v / max(applied, 1), 1) for k, v in total.items()}
+    return {k: v for k, v in sorted(per.items(), key=lambda kv: -kv[1]) if v >= 1.0}
 
 
 def _transport_of(device_id: str) -> str:
@@ -453,6 +467,7 @@ def run_soak(args) -> dict:
         "ingestion_rate_per_s": round(applied_total / max(drained_at, 1e-9), 1),  # load+drain
         **bs.latency_fields(summary),
         "service_cpu_s": round(sum(f["cpu_s"] for f in finals), 1),
+        "service_cpu_us_per_batch_by_thread": cpu_per_batch_by_thread(finals, applied_total),
     }
     ok = True
     if n_zenoh:
