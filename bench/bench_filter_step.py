@@ -165,46 +165,51 @@ def block_dim_sweep(device: str, repeats: int, block_dims=(32, 64, 128)) -> dict
     return out
 
 
+def step_device_ms(
+    states: list[FilterState], args: tuple[wp.array, ...], device: str, block_dim: int
+) -> dict[str, float]:
+    """Device milliseconds by kernel (and copy) of one fused step of ``states`` after a
+    warm-up, largest first: Warp's CUDA activity timer, so the kernels alone apart from the
+    host's launch work."""
+    batch0 = kb.DeviceMixtureBatch.from_states(
+        states, device=device, fused=True, block_dim=block_dim
+    )
+    batch0.copy().step(*args)
+    batch = batch0.copy()
+    wp.synchronize_device(device)
+    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+    batch.step(*args)
+    wp.synchronize_device(device)
+    per_kernel: dict[str, float] = {}
+    for r in wp.timing_end():
+        per_kernel[r.name] = per_kernel.get(r.name, 0.0) + r.elapsed
+    return dict(sorted(per_kernel.items(), key=lambda kv: -kv[1]))
+
+
+def kernel_times(device: str, block_dims=(32, 64)) -> dict[int, dict[str, float]]:
+    """:func:`step_device_ms` of one fused B = 10 000 step by lanes per UE."""
+    states, args = dense_10k_args(device)
+    return {bd: step_device_ms(states, args, device, bd) for bd in block_dims}
+
+
 def register_cap_sweep(
     device: str, repeats: int, caps: tuple[int | None, ...] = (None, 56, 64, 72, 80, 96)
 ) -> dict[str, float]:
     """Device milliseconds of the fused kernel in one B = 10 000, J = 50, M = 30 step (32
     lanes) by its register cap per thread (``None``: the compiler's choice), medians of
     ``repeats``; each cap's kernel replaces the module's for the run, then it is restored."""
+    states, args = dense_10k_args(device)
     default = fused_step.fused_step_kernel
     out = {}
     try:
         for cap in caps:
             kernel = fused_step._make_fused_step_kernel(one_lane=False, cuda_max_registers=cap)
             fused_step.fused_step_kernel = kernel
-            runs = [kernel_times(device, (32,))[32] for _ in range(repeats)]
+            runs = [step_device_ms(states, args, device, 32) for _ in range(repeats)]
             fused = [next(v for k, v in r.items() if "fused_step" in k) for r in runs]
             out[str(cap)] = statistics.median(fused)
     finally:
         fused_step.fused_step_kernel = default
-    return out
-
-
-def kernel_times(device: str, block_dims=(32, 64)) -> dict[int, dict[str, float]]:
-    """Device milliseconds by kernel (and copy) of one fused B = 10 000 step after a warm-up,
-    by lanes per UE: Warp's CUDA activity timer, so the kernel alone apart from the host's
-    launch work."""
-    states, args = dense_10k_args(device)
-    out = {}
-    for block_dim in block_dims:
-        batch0 = kb.DeviceMixtureBatch.from_states(
-            states, device=device, fused=True, block_dim=block_dim
-        )
-        batch0.copy().step(*args)
-        batch = batch0.copy()
-        wp.synchronize_device(device)
-        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-        batch.step(*args)
-        wp.synchronize_device(device)
-        per_kernel: dict[str, float] = {}
-        for r in wp.timing_end():
-            per_kernel[r.name] = per_kernel.get(r.name, 0.0) + r.elapsed
-        out[block_dim] = dict(sorted(per_kernel.items(), key=lambda kv: -kv[1]))
     return out
 
 
