@@ -9,7 +9,7 @@
 #   PARTITIONS=8 DEVICES="1000 2000" bash bench/gpu_service.sh   (8 service processes)
 # LINGER_MS / MIN_DEVICES (default 10 / 256) set the step loop's micro-batching: a Warp step
 # costs ~5 ms whatever its size, so the GPU backend wants fewer, larger steps than the CPU
-# default (2 ms / 64 devices).
+# default (10 ms / 64 devices).
 set -uo pipefail
 export PYTHONPATH=/tmp/site:.${PYTHONPATH:+:$PYTHONPATH}
 export PYTHONUNBUFFERED=1
