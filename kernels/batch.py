@@ -25,7 +25,13 @@ import warp as wp
 
 from radarmap.filter.config import PhdConfig
 from radarmap.filter.mixture import GaussianMixture
-from radarmap.filter.phd import FilterState, StepResult, batch_inputs
+from radarmap.filter.phd import (
+    BatchStepResult,
+    FilterState,
+    StepResult,
+    batch_inputs,
+    segment_offsets,
+)
 from radarmap.kernels import fused_step as F  # noqa: N812
 from radarmap.kernels import phd_kernels as K  # noqa: N812
 from radarmap.kernels.runtime import default_device, init_warp
@@ -966,8 +972,18 @@ class WarpBatchStepper:
         detections: Sequence[np.ndarray],
     ) -> list[StepResult]:
         """Advance every state by one step: UE b is at ``ue_xy[b]`` with ``detections[b]``."""
+        return self.step_batch(states, ue_xy, detections).split()
+
+    def step_batch(
+        self,
+        states: Sequence[FilterState],
+        ue_xy: np.ndarray,
+        detections: Sequence[np.ndarray],
+    ) -> BatchStepResult:
+        """:meth:`step` with its results in flat form."""
         ue_xy, dets = batch_inputs(states, ue_xy, detections)
-        det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
+        n_det = np.fromiter((len(z) for z in dets), np.int64, len(dets))
+        det_off = segment_offsets(n_det)
         flat_dets = np.concatenate(dets) if dets else np.zeros((0, 2))
         batch = DeviceMixtureBatch.from_states(
             states,
@@ -978,28 +994,29 @@ class WarpBatchStepper:
             self.fused,
             self.block_dim,
         )
-        out = batch.step(ue_xy, det_off, flat_dets)
+        out = batch.step(ue_xy, det_off.astype(np.int32), flat_dets)
         flat, off = batch.mixtures.to_host()
+        # UE b's rows off[b]:off[b + 1] of the new state: its posterior, then its births
+        n_rows = np.diff(off)
+        n_post = out.posterior_count.numpy().astype(np.int64)
+        owner = np.repeat(np.arange(len(states)), n_rows)
+        is_posterior = np.arange(len(flat)) - off[owner] < n_post[owner]
+        result = BatchStepResult(
+            np.fromiter((s.steps for s in states), np.int64, len(states)),
+            ue_xy,
+            flat.select(is_posterior),
+            segment_offsets(n_post),
+            flat.select(~is_posterior),
+            segment_offsets(n_rows - n_post),
+            out.gated.numpy().astype(bool),
+            det_off,
+        )
         # Python ints for the per-UE slicing (cheaper than numpy scalars)
-        bounds, n_post = off.tolist(), out.posterior_count.numpy().tolist()
-        det_bounds = det_off.tolist()
-        gated = out.gated.numpy().astype(bool)
-        results = []
+        bounds, born = off.tolist(), ((n_rows - n_post) // 2).tolist()
+        xy = list(ue_xy)  # rows of batch_inputs' own copy, shared by the states and the result
         for b, state in enumerate(states):
-            lo, hi, split = bounds[b], bounds[b + 1], bounds[b] + n_post[b]
-            u = ue_xy[b]  # a row of batch_inputs' own copy, shared by the state and result
-            mixture = flat.select(slice(lo, hi))
-            results.append(
-                StepResult(
-                    state.steps,
-                    u,
-                    flat.select(slice(lo, split)),
-                    flat.select(slice(split, hi)),
-                    gated[det_bounds[b] : det_bounds[b + 1]],
-                )
-            )
-            state.mixture = mixture
-            state.ue_xy = u
-            state.next_birth_id += (hi - split) // 2
+            state.mixture = flat.select(slice(bounds[b], bounds[b + 1]))
+            state.ue_xy = xy[b]
+            state.next_birth_id += born[b]
             state.steps += 1
-        return results
+        return result

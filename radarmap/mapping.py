@@ -188,15 +188,24 @@ def extract_landmark_table(
     """:func:`extract_landmarks` of many UEs (``ue_xy`` ``(B, 2)``) as one table, in one sort
     over all their components."""
     counts = np.fromiter((len(p) for p in posteriors), np.int64, len(posteriors))
+    return extract_landmark_table_flat(
+        steps, ue_xy, GaussianMixture.concatenate(posteriors), counts
+    )
+
+
+def extract_landmark_table_flat(
+    steps: Sequence[int], ue_xy: np.ndarray, posterior: GaussianMixture, counts: np.ndarray
+) -> LandmarkTable:
+    """:func:`extract_landmark_table` of the posteriors of B UEs given as one flat mixture:
+    UE b's components are the next ``counts[b]`` rows (a batched step's flat result)."""
     ue_xy = np.asarray(ue_xy, dtype=np.float64).reshape(-1, 2)
     steps = np.asarray(steps, dtype=np.int64).reshape(-1)
-    owner = np.repeat(np.arange(len(posteriors)), counts)
-    weights = np.concatenate([p.weights for p in posteriors] + [np.zeros(0)])
-    birth_ids = np.concatenate([p.birth_ids for p in posteriors] + [np.zeros(0, np.int64)])
-    types = np.concatenate([p.types for p in posteriors] + [np.zeros(0, np.int8)])
+    owner = np.repeat(np.arange(len(counts)), counts)
+    weights, birth_ids = posterior.weights, posterior.birth_ids
+    types = posterior.types
     key = birth_ids * 2 + types
     span = int(key.max(initial=0)) + 1
-    if span * max(len(posteriors), 1) >= 2**62:
+    if span * max(len(counts), 1) >= 2**62:
         raise ValueError("extract_landmark_table: birth ids too large for one key space")
     # one stable sort by (UE, birth id, type) groups the rows; a group's head is its heaviest
     # row, the first in input order on ties
@@ -213,16 +222,14 @@ def extract_landmark_table(
         summed = np.add.reduceat(sorted_weights, first)
     else:
         heads, summed = np.zeros(0, dtype=np.intp), np.zeros(0)
-    means = np.concatenate([p.means.reshape(-1, 2) for p in posteriors] + [np.zeros((0, 2))])
-    covs = np.concatenate([p.covs.reshape(-1, 2, 2) for p in posteriors] + [np.zeros((0, 2, 2))])
     return LandmarkTable(
         steps=steps,
         ue_xy=ue_xy,
         owner=owner[heads],
         birth_ids=birth_ids[heads],
         types=types[heads].astype(np.int8, copy=False),
-        xy=means[heads],
-        covs=covs[heads],
+        xy=posterior.means.reshape(-1, 2)[heads],
+        covs=posterior.covs.reshape(-1, 2, 2)[heads],
         weights=summed,
     )
 

@@ -41,14 +41,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from radarmap.filter import FilterState, NumpyBatchStepper, PhdConfig
+from radarmap.filter import (
+    BatchStepResult,
+    FilterState,
+    NumpyBatchStepper,
+    PhdConfig,
+    step_batch,
+)
 from radarmap.filter.config import preset_config
 from radarmap.landmark import LandmarkType
 from radarmap.mapping import (
     LandmarkEstimates,
     LandmarkRow,
     OnlineMap,
-    extract_landmark_table,
+    extract_landmark_table_flat,
     postprocess,
 )
 from radarmap.service.config import ServiceConfig
@@ -233,16 +239,14 @@ class Device:
 
 
 def record_steps(
-    items: list[tuple[Device, ValidBatch]], results: list, now_ns: int
+    items: list[tuple[Device, ValidBatch]], result: BatchStepResult, now_ns: int
 ) -> list[tuple[Device, MapSnapshot]]:
-    """Fold one stepper call's results (one per device, same config) into the devices'
-    histories, online maps and snapshots: the landmarks of all devices are extracted, their
-    online maps updated and the rows to keep and to show selected as one table, which is
-    split per device once."""
-    table = extract_landmark_table(
-        [r.step for r in results],
-        np.stack([r.ue_xy for r in results]),
-        [r.posterior for r in results],
+    """Fold one stepper call's result (device b is UE b of it; one config) into the devices'
+    histories, online maps and snapshots: the landmarks of all devices are extracted from the
+    flat posterior, their online maps updated and the rows to keep and to show selected as
+    one table, which is split per device once."""
+    table = extract_landmark_table_flat(
+        result.steps, result.ue_xy, result.posterior, np.diff(result.posterior_bounds)
     )
     present, shown = OnlineMap.update_table([d.online for d, _ in items], table)
     kept = table.select(present).split_rows()
@@ -758,7 +762,7 @@ class MappingCore:
         return published
 
     def _step(self, work: list[tuple[Device, ValidBatch, asyncio.Future | None]]) -> tuple:
-        """Step thread: step each config group (in parallel chunks); the (items, results) of
+        """Step thread: step each config group (in parallel chunks); the (items, result) of
         every stepper call that succeeded and the (items, exception) of every one that failed.
 
         A group of at least ``2 * MIN_CHUNK_DEVICES`` devices is split into up to
@@ -779,29 +783,31 @@ class MappingCore:
         for (items, chunk), fut in zip(chunks, [None, *futures], strict=True):
             # every chunk is waited for, even after a failure: a stepped one is recorded
             try:
-                results = self._step_chunk(items, chunk) if fut is None else fut.result()
-                stepped.append((items, results))
+                result = self._step_chunk(items, chunk) if fut is None else fut.result()
+                stepped.append((items, result))
             except Exception as exc:
                 errors.append((items, exc))
         self.stats.stepper_calls += len(stepped)
         self.stats.step_seconds += time.perf_counter() - t0
         return stepped, errors
 
-    def _step_chunk(self, items: list[tuple[Device, ValidBatch]], chunk: int) -> list:
-        """One stepper call for ``items`` (one config): its per-device results."""
+    def _step_chunk(self, items: list[tuple[Device, ValidBatch]], chunk: int) -> BatchStepResult:
+        """One stepper call for ``items`` (one config): its result, device b as UE b."""
         config = items[0][0].config
         stepper = self._stepper(items[0][0].key, chunk, config)
         states = [d.filter for d, _ in items]
         ue = np.stack([b.ue_xy for _, b in items])
-        return stepper.step(states, ue, [b.detections for _, b in items])
+        return step_batch(stepper, states, ue, [b.detections for _, b in items])
 
-    def _record(self, stepped: list[tuple[list[tuple[Device, ValidBatch]], list]]) -> int:
+    def _record(
+        self, stepped: list[tuple[list[tuple[Device, ValidBatch]], BatchStepResult]]
+    ) -> int:
         """Record thread: fold every device's step into its maps; publish them. The number of
         maps published."""
         t0 = time.perf_counter()
         updated: list[tuple[Device, MapSnapshot]] = []
-        for items, results in stepped:
-            chunk_updated = record_steps(items, results, time.time_ns())
+        for items, result in stepped:
+            chunk_updated = record_steps(items, result, time.time_ns())
             # "map updated": every device's snapshot (GetMap, WatchMap, queries) reflects its
             # batch; one clock reading per stepper call
             stamps = np.fromiter((b.timestamp_ns for _, b in items), np.int64, len(items))

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from radarmap.filter import NumpyBatchStepper, PhdConfig
+from radarmap.filter import NumpyBatchStepper, PhdConfig, step_batch
 from radarmap.measurement import SingleBounceModel, simulate_scans
 from radarmap.scenario import load_scenario
 from radarmap.service import durability
@@ -197,8 +197,8 @@ def step(device: Device, stepper: NumpyBatchStepper, raw) -> None:
     device.last_accepted = vb.seq
     device.recent.append(vb.seq)
     device.recent_set.add(vb.seq)
-    (result,) = stepper.step([device.filter], vb.ue_xy[None], [vb.detections])
-    record_steps([(device, vb)], [result], now_ns=vb.timestamp_ns + 5)
+    result = step_batch(stepper, [device.filter], vb.ue_xy[None], [vb.detections])
+    record_steps([(device, vb)], result, now_ns=vb.timestamp_ns + 5)
 
 
 def assert_same_device(a: Device, b: Device) -> None:

@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 import warp as wp
 
+from radarmap.filter import VectorizedBatchStepper
 from radarmap.filter.birth import MeasurementDrivenBirth
 from radarmap.filter.config import PhdConfig
 from radarmap.filter.mixture import GaussianMixture
 from radarmap.filter.models import wrap_angle
-from radarmap.filter.phd import FilterState, NumpyBatchStepper
+from radarmap.filter.phd import BatchStepResult, FilterState, NumpyBatchStepper, step_batch
 from radarmap.filter.predictor import PhdPredictor
 from radarmap.filter.reducer import MixtureReducer
 from radarmap.filter.updater import PhdUpdater, component_terms, pair_likelihoods
@@ -406,6 +407,44 @@ def test_whole_step_empty_ues(path: str) -> None:
 @pytest.mark.parametrize("path", list(PATHS))
 def test_whole_step_single_ue(path: str) -> None:
     run_both(PhdConfig(), corridor_walk(1, 8, seed=8), path=path)
+
+
+STEPPERS = {
+    "warp": lambda c: kb.WarpBatchStepper(c, DEVICE),
+    "vectorized": VectorizedBatchStepper,
+    "numpy": NumpyBatchStepper,  # no step_batch of its own: step_batch concatenates its results
+}
+
+
+@pytest.mark.parametrize("name", list(STEPPERS))
+def test_step_batch_is_the_flat_form_of_the_reference_results(name: str) -> None:
+    """step_batch (what the service calls) gives the numpy reference's per-UE results,
+    concatenated, with UE b's rows at its bounds; split() gives them back per UE."""
+    steps = with_empty_ues(corridor_walk(4, 6, seed=12))
+    ref_states = [FilterState() for _ in range(4)]
+    got_states = copy.deepcopy(ref_states)
+    ref_stepper, got_stepper = NumpyBatchStepper(PhdConfig()), STEPPERS[name](PhdConfig())
+    for ue, dets in steps:
+        ref = BatchStepResult.concatenate(ref_stepper.step(ref_states, ue, dets))
+        got = step_batch(got_stepper, got_states, ue, dets)
+        assert len(got) == 4 and got.steps.tolist() == ref.steps.tolist()
+        np.testing.assert_array_equal(got.ue_xy, ref.ue_xy)
+        for bounds in ("posterior_bounds", "birth_bounds", "detection_bounds"):
+            assert getattr(got, bounds).tolist() == getattr(ref, bounds).tolist(), bounds
+        np.testing.assert_array_equal(got.gated, ref.gated)
+        same_mixture(ref.posterior, got.posterior)
+        same_mixture(ref.births, got.births)
+        for r, g in zip(ref.split(), got.split(), strict=True):
+            assert r.step == g.step
+            same_mixture(r.posterior, g.posterior)
+            same_mixture(r.births, g.births)
+            np.testing.assert_array_equal(g.gated, r.gated)
+        for r, g in zip(ref_states, got_states, strict=True):
+            same_mixture(r.mixture, g.mixture)
+            assert (r.next_birth_id, r.steps) == (g.next_birth_id, g.steps)
+    assert len(ref.posterior) > 0 and ref.posterior_bounds[2] == ref.posterior_bounds[1]
+    empty = step_batch(got_stepper, [], np.zeros((0, 2)), [])
+    assert len(empty) == 0 and empty.posterior_bounds.tolist() == [0]
 
 
 @pytest.mark.parametrize("block_dim", [1, 8])

@@ -372,7 +372,9 @@ def test_bad_zenoh_samples_are_dropped_and_counted(service, client):
         assert dropped("decode") == 1 and dropped("key_mismatch") == 1
         assert dropped("invalid") == 1
         assert code_of(lambda: client.get_map("someone-else"))[0] == grpc.StatusCode.NOT_FOUND
-        assert client.get_map("zbad").steps == 1
+        # seq 3 was accepted before seq 2 was refused; its step is applied asynchronously
+        wait_for(lambda: client.get_map("zbad").steps == 1, what="seq 3 applied")
+        assert client.get_map("zbad").last_seq == 3
     finally:
         session.close()
 
@@ -749,7 +751,7 @@ def test_batched_backends_give_the_numpy_map(scans, backend):
 def test_parallel_step_chunks_equal_stepping_each_device_alone(scans):
     """A step of 80 devices runs in chunks on two threads (MIN_CHUNK_DEVICES = 32); every
     device's filter, online map and history equal those of the device stepped on its own."""
-    from radarmap.filter import NumpyBatchStepper
+    from radarmap.filter import NumpyBatchStepper, step_batch
     from radarmap.filter.config import preset_config
     from radarmap.filter.vectorized import VectorizedBatchStepper
     from radarmap.service.core import MIN_CHUNK_DEVICES, Device, MappingCore, record_steps
@@ -773,8 +775,8 @@ def test_parallel_step_chunks_equal_stepping_each_device_alone(scans):
                 s = scans[(7 * i + k) % len(scans)]
                 vb = validate_batch(make_batch(dc.device_id, k + 1, s.ue_xy, s.detections))
                 work.append((dc, vb, None))
-                (result,) = stepper.step([da.filter], vb.ue_xy[None], [vb.detections])
-                record_steps([(da, vb)], [result], 0)
+                result = step_batch(stepper, [da.filter], vb.ue_xy[None], [vb.detections])
+                record_steps([(da, vb)], result, 0)
             calls = core.stats.stepper_calls
             core._apply(work)
             assert core.stats.stepper_calls - calls == 2  # two chunks of 40
@@ -811,7 +813,7 @@ def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(
     step ahead)."""
     import asyncio
 
-    from radarmap.filter import NumpyBatchStepper
+    from radarmap.filter import NumpyBatchStepper, step_batch
     from radarmap.filter.config import preset_config
     from radarmap.service.core import Device, MappingCore, record_steps
     from radarmap.service.validation import validate_batch
@@ -872,8 +874,8 @@ def test_pipelined_step_loop_keeps_order_and_quiesced_sees_whole_steps(
     for i in range(n_devices):
         alone = Device(ids[i], config, 100, False)
         for vb in batches(i):
-            (result,) = stepper.step([alone.filter], vb.ue_xy[None], [vb.detections])
-            record_steps([(alone, vb)], [result], 0)
+            result = step_batch(stepper, [alone.filter], vb.ue_xy[None], [vb.detections])
+            record_steps([(alone, vb)], result, 0)
         device = core.devices[ids[i]]
         assert device.filter.steps == n_steps
         np.testing.assert_allclose(device.filter.mixture.means, alone.filter.mixture.means)

@@ -9,13 +9,21 @@ from radarmap.filter.models import (
     ScattererTransition,
     wrap_angle,
 )
-from radarmap.filter.phd import EKPHDFilter, FilterState, NumpyBatchStepper, StepResult
+from radarmap.filter.phd import (
+    BatchStepResult,
+    EKPHDFilter,
+    FilterState,
+    NumpyBatchStepper,
+    StepResult,
+    step_batch,
+)
 from radarmap.filter.predictor import PhdPredictor
 from radarmap.filter.reducer import MixtureReducer
 from radarmap.filter.updater import PhdUpdater, UpdateResult
 from radarmap.filter.vectorized import VectorizedBatchStepper
 
 __all__ = [
+    "BatchStepResult",
     "EKPHDFilter",
     "FilterState",
     "GaussianMixture",
@@ -31,5 +39,6 @@ __all__ = [
     "StepResult",
     "UpdateResult",
     "VectorizedBatchStepper",
+    "step_batch",
     "wrap_angle",
 ]

@@ -48,6 +48,84 @@ class StepResult:
     gated: np.ndarray  # (M,) bool: detection j fell in some component's gate
 
 
+def segment_offsets(counts: np.ndarray) -> np.ndarray:
+    """o_0 = 0, o_b+1 = o_b + n_b: the first row of each segment, and the total last."""
+    out = np.zeros(len(counts) + 1, dtype=np.int64)
+    np.cumsum(counts, out=out[1:])
+    return out
+
+
+@dataclass(slots=True)
+class BatchStepResult:
+    """What one filter step of B UEs produced, in flat form (not modified once made).
+
+    UE b's rows are ``posterior_bounds[b]:posterior_bounds[b + 1]`` of ``posterior``,
+    ``birth_bounds[b]:birth_bounds[b + 1]`` of ``births`` and ``detection_bounds[b]:
+    detection_bounds[b + 1]`` of ``gated``: one :class:`StepResult` per UE, concatenated, so
+    that a service records a step of many UEs with array operations rather than objects per UE.
+    """
+
+    steps: np.ndarray  # (B,) int64: each UE's step index (its state's ``steps`` before it)
+    ue_xy: np.ndarray  # (B, 2)
+    posterior: GaussianMixture
+    posterior_bounds: np.ndarray  # (B + 1,) int64
+    births: GaussianMixture
+    birth_bounds: np.ndarray  # (B + 1,) int64
+    gated: np.ndarray  # (sum_b M_b,) bool
+    detection_bounds: np.ndarray  # (B + 1,) int64
+
+    def __len__(self) -> int:
+        return len(self.steps)
+
+    def split(self) -> list[StepResult]:
+        """One StepResult per UE (views of the flat arrays)."""
+        steps, xy = self.steps.tolist(), list(self.ue_xy)
+        po, bo = self.posterior_bounds.tolist(), self.birth_bounds.tolist()
+        do = self.detection_bounds.tolist()
+        post, births, gated = self.posterior, self.births, self.gated
+        return [
+            StepResult(
+                steps[b],
+                xy[b],
+                post.select(slice(po[b], po[b + 1])),
+                births.select(slice(bo[b], bo[b + 1])),
+                gated[do[b] : do[b + 1]],
+            )
+            for b in range(len(steps))
+        ]
+
+    @classmethod
+    def concatenate(cls, results: Sequence[StepResult]) -> "BatchStepResult":
+        """The flat form of per-UE results, in order."""
+        n = len(results)
+        return cls(
+            np.fromiter((r.step for r in results), np.int64, n),
+            np.array([r.ue_xy for r in results], dtype=np.float64).reshape(n, 2),
+            GaussianMixture.concatenate([r.posterior for r in results]),
+            segment_offsets(np.fromiter((len(r.posterior) for r in results), np.int64, n)),
+            GaussianMixture.concatenate([r.births for r in results]),
+            segment_offsets(np.fromiter((len(r.births) for r in results), np.int64, n)),
+            np.concatenate([r.gated for r in results] + [np.zeros(0, dtype=bool)]),
+            segment_offsets(np.fromiter((len(r.gated) for r in results), np.int64, n)),
+        )
+
+
+def step_batch(
+    stepper: object,
+    states: Sequence[FilterState],
+    ue_xy: np.ndarray,
+    detections: Sequence[np.ndarray],
+) -> BatchStepResult:
+    """One step of a batched stepper in flat form: its own ``step_batch`` where it has one
+    (the vectorised and Warp steppers produce the flat form natively), else its per-UE
+    ``step`` results concatenated (any object with the :meth:`NumpyBatchStepper.step`
+    contract is a stepper)."""
+    native = getattr(stepper, "step_batch", None)
+    if native is not None:
+        return native(states, ue_xy, detections)
+    return BatchStepResult.concatenate(stepper.step(states, ue_xy, detections))
+
+
 def as_inputs(ue_xy: np.ndarray, detections: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A UE position (2,) and detections (M, 2) as float64 arrays of those shapes."""
     ue = np.asarray(ue_xy, dtype=np.float64).reshape(2)

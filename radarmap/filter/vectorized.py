@@ -26,19 +26,18 @@ from radarmap.filter.birth import MeasurementDrivenBirth
 from radarmap.filter.config import PhdConfig
 from radarmap.filter.mixture import GaussianMixture
 from radarmap.filter.models import RangeBearingModel, ReflectorTransition, wrap_angle
-from radarmap.filter.phd import FilterState, StepResult, batch_inputs
+from radarmap.filter.phd import (
+    BatchStepResult,
+    FilterState,
+    StepResult,
+    batch_inputs,
+    segment_offsets,
+)
 from radarmap.filter.reducer import MixtureReducer
 from radarmap.landmark import LandmarkType
 
 _WINDOW_SLACK = 1e-9  # relative widening of the pre-filter windows, far above rounding
 _ENTRIES = ((0, 0), (0, 1), (1, 0), (1, 1))
-
-
-def _offsets(counts: np.ndarray) -> np.ndarray:
-    """o_0 = 0, o_b+1 = o_b + n_b: the first row of each segment, and the total last."""
-    out = np.zeros(len(counts) + 1, dtype=np.int64)
-    np.cumsum(counts, out=out[1:])
-    return out
 
 
 def _take(m: GaussianMixture, index: np.ndarray) -> GaussianMixture:
@@ -114,7 +113,7 @@ def _window_pairs(
     )
     counts = np.maximum(hi - lo, 0)
     q = np.repeat(by_q, counts)
-    s = np.arange(len(q)) + np.repeat(lo - _offsets(counts)[:-1], counts)
+    s = np.arange(len(q)) + np.repeat(lo - segment_offsets(counts)[:-1], counts)
     return q, order[s]
 
 
@@ -186,10 +185,19 @@ class VectorizedBatchStepper:
         detections: Sequence[np.ndarray],
     ) -> list[StepResult]:
         """Advance every state by one step: UE b is at ``ue_xy[b]`` with ``detections[b]``."""
+        return self.step_batch(states, ue_xy, detections).split()
+
+    def step_batch(
+        self,
+        states: Sequence[FilterState],
+        ue_xy: np.ndarray,
+        detections: Sequence[np.ndarray],
+    ) -> BatchStepResult:
+        """:meth:`step` with its results in flat form."""
         ue, z_list = batch_inputs(states, ue_xy, detections)
         n_ues = len(ue)
         if n_ues == 0:
-            return []
+            return BatchStepResult.concatenate([])
         mixtures = [s.mixture for s in states]
         prior = GaussianMixture(
             weights=np.concatenate([m.weights for m in mixtures], dtype=np.float64),
@@ -344,7 +352,7 @@ class VectorizedBatchStepper:
         merged.covs[same] = np.take(s.covs, raw, axis=0)
         by_weight = _stable_order(head_ue, -merged.weights)
         rank = np.empty(len(heads), dtype=np.int64)
-        rank[by_weight] = np.arange(len(heads)) - _offsets(per_ue)[head_ue[by_weight]]
+        rank[by_weight] = np.arange(len(heads)) - segment_offsets(per_ue)[head_ue[by_weight]]
         kept = np.flatnonzero(rank < c.max_components)
         return _take(merged, kept), head_ue[kept]
 
@@ -382,8 +390,8 @@ class VectorizedBatchStepper:
         n_ues, n = len(ue), len(z)
         n_born = np.bincount(z_ue, minlength=n_ues)
         next_id = np.fromiter((s.next_birth_id for s in states), dtype=np.int64, count=n_ues)
-        k = np.arange(n) - _offsets(n_born)[z_ue]
-        scatterer_row = 2 * _offsets(n_born)[z_ue] + k
+        k = np.arange(n) - segment_offsets(n_born)[z_ue]
+        scatterer_row = 2 * segment_offsets(n_born)[z_ue] + k
         rows = np.concatenate([scatterer_row, scatterer_row + np.take(n_born, z_ue)])
         order = np.empty(2 * n, dtype=np.int64)
         order[rows] = np.arange(2 * n)
@@ -415,13 +423,22 @@ class VectorizedBatchStepper:
         n_born: np.ndarray,
         gated: np.ndarray,
         det_ue: np.ndarray,
-    ) -> list[StepResult]:
-        """Split the flat results into per-UE StepResults and advance the states: mixture =
-        posterior + births (its own copy), ue_xy, next_birth_id += births, steps += 1."""
+    ) -> BatchStepResult:
+        """The flat results, and the states advanced: mixture = posterior + births (its own
+        copy), ue_xy, next_birth_id += births, steps += 1."""
         n_ues = len(ue)
         n_post = np.bincount(post_ue, minlength=n_ues)
-        po, bo = _offsets(n_post), _offsets(2 * n_born)
-        so = po + bo
+        po, bo = segment_offsets(n_post), segment_offsets(2 * n_born)
+        result = BatchStepResult(
+            np.fromiter((s.steps for s in states), np.int64, n_ues),
+            ue,
+            posterior,
+            po,
+            births,
+            bo,
+            gated,
+            segment_offsets(np.bincount(det_ue, minlength=n_ues)),
+        )
         # UE b's state rows: its posterior rows, then its birth rows
         rows = np.concatenate(
             [
@@ -432,26 +449,15 @@ class VectorizedBatchStepper:
         order = np.empty(len(rows), dtype=np.int64)
         order[rows] = np.arange(len(rows))
         nxt = _take(GaussianMixture.concatenate([posterior, births]), order)
-        po, bo, so = po.tolist(), bo.tolist(), so.tolist()
-        do = _offsets(np.bincount(det_ue, minlength=n_ues)).tolist()
+        so = (po + bo).tolist()
         born = n_born.tolist()
         xy = list(ue)
-        results = []
         for b, state in enumerate(states):
-            results.append(
-                StepResult(
-                    state.steps,
-                    xy[b],
-                    _part(posterior, po[b], po[b + 1]),
-                    _part(births, bo[b], bo[b + 1]),
-                    gated[do[b] : do[b + 1]],
-                )
-            )
             state.mixture = _part(nxt, so[b], so[b + 1])
             state.ue_xy = xy[b]
             state.next_birth_id += born[b]
             state.steps += 1
-        return results
+        return result
 
 
 def _part(m: GaussianMixture, lo: int, hi: int) -> GaussianMixture:
