@@ -70,6 +70,9 @@ RECENT_SEQS = 1024
 
 MIN_CHUNK_DEVICES = 32  # smaller groups step in one call: splitting costs more than it saves
 LINGER_SLICE_S = 0.001  # how often a lingering step loop looks at the ready devices
+IDLE_COMPACT_S = 10.0
+"""A device not stepped for this long gets a filter state of its own arrays (see
+:meth:`MappingCore._compact_idle`); the step loop looks for such devices this often."""
 
 
 class ServiceError(Exception):
@@ -159,6 +162,7 @@ class Device:
         self.last_ticket: tuple[int, int] | None = None  # its latest WAL record (durable state)
         self.snapshot_steps = -1  # filter steps of its latest written snapshot
         self.snapshot_time = 0.0  # time.monotonic() when it was written
+        self.stepped_at = 0.0  # time.monotonic() when a step last took one of its batches
         self._full_cache: tuple[int, types_pb2.DeviceMap] | None = None
 
     # -- worker thread -------------------------------------------------------------------
@@ -427,6 +431,7 @@ class MappingCore:
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="radarmap-step")
         self._record_executor = ThreadPoolExecutor(1, thread_name_prefix="radarmap-record")
         self._gate: asyncio.Lock | None = None  # held while the step loop dispatches a step
+        self._next_compact = time.monotonic() + IDLE_COMPACT_S
         self._recording: asyncio.Task | None = None  # the step being recorded, if any
         # chunks 1.. of a step; chunk 0 runs on the step worker itself
         self._chunk_pool = ThreadPoolExecutor(
@@ -674,6 +679,8 @@ class MappingCore:
                 # slows the loop serving the RPCs (bench/RESULTS.md)
                 if not self.config.pipeline_steps or len(work) < self.config.batch_min_devices:
                     await self._finish_recording()
+                if time.monotonic() >= self._next_compact:
+                    await loop.run_in_executor(self._executor, self._compact_idle)
 
     async def _linger(self) -> None:
         """Before a step: wait up to ``batch_linger_ms`` (in slices of LINGER_SLICE_S) while
@@ -726,6 +733,7 @@ class MappingCore:
                 self._ready.pop(device_id, None)
                 continue
             batch, fut = device.pending.popleft()
+            device.stepped_at = time.monotonic()
             self._pending_total -= 1
             if not device.pending:
                 self._ready.pop(device_id, None)
@@ -760,6 +768,21 @@ class MappingCore:
         if errors:
             raise errors[0][1]
         return published
+
+    def _compact_idle(self) -> int:
+        """Step thread, between steps: give every device idle for IDLE_COMPACT_S a filter
+        state of its own arrays; the number compacted. A stepper leaves each state as views of
+        the step's flat arrays (copying them per device would cost every step ~5 copies per
+        device), so an idle device would keep its last step's arrays of every device alive."""
+        now = time.monotonic()
+        self._next_compact = now + IDLE_COMPACT_S
+        compacted = 0
+        for device in list(self.devices.values()):
+            mixture = device.filter.mixture
+            if now - device.stepped_at >= IDLE_COMPACT_S and mixture.weights.base is not None:
+                device.filter.mixture = mixture.copy()
+                compacted += 1
+        return compacted
 
     def _step(self, work: list[tuple[Device, ValidBatch, asyncio.Future | None]]) -> tuple:
         """Step thread: step each config group (in parallel chunks); the (items, result) of

@@ -748,6 +748,56 @@ def test_batched_backends_give_the_numpy_map(scans, backend):
         np.testing.assert_allclose(np.array(walls[0]), np.array(walls[1]), atol=1e-9)
 
 
+@pytest.mark.parametrize("backend", ["vectorized", "warp"])
+def test_idle_devices_get_filter_states_of_their_own(scans, backend):
+    """A step leaves every device's filter state as views of the step's flat arrays; once a
+    device has been idle for IDLE_COMPACT_S, _compact_idle gives it copies (same values), so
+    that an idle device does not keep the arrays of the other devices of its last step alive."""
+    import gc
+    import weakref
+
+    from radarmap.filter.config import preset_config
+    from radarmap.service import core as service_core
+    from radarmap.service.core import Device, MappingCore
+    from radarmap.service.validation import validate_batch
+
+    config = preset_config("paper")
+    core = MappingCore(ServiceConfig(backend=backend), None, config)
+    devices = [Device(f"d{i}", config, 100, False) for i in range(3)]
+    core.devices = {d.device_id: d for d in devices}
+    try:
+        for k in range(6):
+            work = []
+            for i, d in enumerate(devices):
+                s = scans[(5 * i + k) % len(scans)]
+                vb = validate_batch(make_batch(d.device_id, k + 1, s.ue_xy, s.detections))
+                work.append((d, vb, None))
+            core._apply(work)
+        idle, active = devices[:2], devices[2]
+        bases = [weakref.ref(d.filter.mixture.weights.base) for d in devices]
+        assert all(b() is not None for b in bases) and len({id(b()) for b in bases}) == 1
+        before = [d.filter.mixture.copy() for d in devices]
+        now = service_core.time.monotonic()
+        for d in idle:
+            d.stepped_at = now - service_core.IDLE_COMPACT_S
+        active.stepped_at = now
+        assert core._compact_idle() == 2
+        assert core._compact_idle() == 0  # each is compacted once
+        assert core._next_compact > now
+        for d, ref in zip(devices, before, strict=True):
+            for name in ("weights", "means", "covs", "types", "birth_ids"):
+                np.testing.assert_array_equal(getattr(d.filter.mixture, name), getattr(ref, name))
+        assert all(d.filter.mixture.weights.base is None for d in idle)
+        assert active.filter.mixture.weights.base is not None
+        active.stepped_at = now - service_core.IDLE_COMPACT_S
+        assert core._compact_idle() == 1
+        gc.collect()
+        assert bases[0]() is None  # nothing holds the step's arrays any more
+    finally:
+        core._executor.shutdown()
+        core._chunk_pool.shutdown()
+
+
 def test_parallel_step_chunks_equal_stepping_each_device_alone(scans):
     """A step of 80 devices runs in chunks on two threads (MIN_CHUNK_DEVICES = 32); every
     device's filter, online map and history equal those of the device stepped on its own."""
