@@ -139,11 +139,18 @@ class LandmarkTable:
         """One :class:`LandmarkEstimates` per UE (copies: a view would pin the whole table)."""
         return [LandmarkEstimates(*row) for row in self.split_rows()]
 
-    def split_rows(self) -> list[LandmarkRow]:
-        """:meth:`split` as :data:`LandmarkRow` tuples."""
+    def split_rows(self, copy: bool = True) -> list[LandmarkRow]:
+        """:meth:`split` as :data:`LandmarkRow` tuples; ``copy=False``: views of the table
+        (cheaper, but each keeps the whole table alive)."""
         bounds = self.bounds.tolist()  # Python ints: slicing with them is cheaper
         ue_xy = self.ue_xy.copy()  # (B, 2): each UE's row is a view of this private copy
         ids, types, xy, covs, weights = self.birth_ids, self.types, self.xy, self.covs, self.weights
+        steps = zip(self.steps.tolist(), bounds[:-1], bounds[1:], strict=True)
+        if not copy:
+            return [
+                (k, ue_xy[b], ids[lo:hi], types[lo:hi], xy[lo:hi], covs[lo:hi], weights[lo:hi])
+                for b, (k, lo, hi) in enumerate(steps)
+            ]
         return [
             (
                 k,
@@ -154,9 +161,7 @@ class LandmarkTable:
                 covs[lo:hi].copy(),
                 weights[lo:hi].copy(),
             )
-            for b, (k, lo, hi) in enumerate(
-                zip(self.steps.tolist(), bounds[:-1], bounds[1:], strict=True)
-            )
+            for b, (k, lo, hi) in enumerate(steps)
         ]
 
 
@@ -559,9 +564,19 @@ class OnlineMap:
             rows = np.zeros(0, dtype=np.intp)
         birth_bounds = np.searchsorted(births // span, np.arange(n_maps + 1)).tolist()
         ids = births - np.repeat(np.arange(n_maps) * span, np.diff(birth_bounds))
+        # views of this step's arrays (each map's are replaced at its next update; a map that
+        # stops being updated keeps them alive until it is compacted)
         for m, lo, hi in zip(maps, birth_bounds[:-1], birth_bounds[1:], strict=True):
-            m._births, m._counters = ids[lo:hi].copy(), counters[lo:hi].copy()
+            m._births, m._counters = ids[lo:hi], counters[lo:hi]
         return row_present, rows
+
+    def compact(self) -> bool:
+        """Give the map counters of its own (after :meth:`update_table` they are views of
+        the arrays of every map updated with it); whether they were views."""
+        if self._counters.base is None:
+            return False
+        self._births, self._counters = self._births.copy(), self._counters.copy()
+        return True
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The counters as plain arrays (for snapshots), keyed by :attr:`_FIELDS`."""

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import importlib
 import logging
 import threading
@@ -134,6 +135,21 @@ class MapSnapshot:
     covs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))
     weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
     birth_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    def compacted(self) -> MapSnapshot | None:
+        """This snapshot with arrays of its own, or None when they are already (a recorded
+        snapshot holds views of its step's table of shown landmarks of every device)."""
+        if self.xy.base is None:
+            return None
+        return dataclasses.replace(
+            self,
+            ue_xy=None if self.ue_xy is None else self.ue_xy.copy(),
+            types=self.types.copy(),
+            xy=self.xy.copy(),
+            covs=self.covs.copy(),
+            weights=self.weights.copy(),
+            birth_ids=self.birth_ids.copy(),
+        )
 
 
 class Device:
@@ -253,8 +269,8 @@ def record_steps(
         result.steps, result.ue_xy, result.posterior, np.diff(result.posterior_bounds)
     )
     present, shown = OnlineMap.update_table([d.online for d, _ in items], table)
-    kept = table.select(present).split_rows()
-    views = table.select(shown).split_rows()
+    kept = table.select(present).split_rows()  # copies: the history keeps them for long
+    views = table.select(shown).split_rows(copy=False)  # replaced at the device's next step
     updated = []
     for (device, batch), k, v in zip(items, kept, views, strict=True):
         device.record(k, v, batch, now_ns)
@@ -679,8 +695,8 @@ class MappingCore:
                 # slows the loop serving the RPCs (bench/RESULTS.md)
                 if not self.config.pipeline_steps or len(work) < self.config.batch_min_devices:
                     await self._finish_recording()
-                if time.monotonic() >= self._next_compact:
-                    await loop.run_in_executor(self._executor, self._compact_idle)
+            if time.monotonic() >= self._next_compact:
+                await self.quiesced(self._compact_idle)
 
     async def _linger(self) -> None:
         """Before a step: wait up to ``batch_linger_ms`` (in slices of LINGER_SLICE_S) while
@@ -770,18 +786,27 @@ class MappingCore:
         return published
 
     def _compact_idle(self) -> int:
-        """Step thread, between steps: give every device idle for IDLE_COMPACT_S a filter
-        state of its own arrays; the number compacted. A stepper leaves each state as views of
-        the step's flat arrays (copying them per device would cost every step ~5 copies per
-        device), so an idle device would keep its last step's arrays of every device alive."""
+        """While no step is filtered or recorded (:meth:`quiesced`): give every device idle
+        for IDLE_COMPACT_S a filter state, online map and snapshot of its own arrays; the
+        number of devices compacted. A step leaves them as views of its arrays of every device
+        stepped in it (copying them per device would cost each step ~12 copies per device),
+        which a device's next step replaces; so an idle device would keep its last step's
+        arrays of every device alive."""
         now = time.monotonic()
         self._next_compact = now + IDLE_COMPACT_S
         compacted = 0
         for device in list(self.devices.values()):
-            mixture = device.filter.mixture
-            if now - device.stepped_at >= IDLE_COMPACT_S and mixture.weights.base is not None:
+            if now - device.stepped_at < IDLE_COMPACT_S:
+                continue
+            mixture, snapshot = device.filter.mixture, device.snapshot.compacted()
+            views = mixture.weights.base is not None
+            if views:
                 device.filter.mixture = mixture.copy()
-                compacted += 1
+            views |= device.online.compact()
+            if snapshot is not None:
+                with device.lock:
+                    device.snapshot = snapshot
+            compacted += views or snapshot is not None
         return compacted
 
     def _step(self, work: list[tuple[Device, ValidBatch, asyncio.Future | None]]) -> tuple:

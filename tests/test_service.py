@@ -750,9 +750,10 @@ def test_batched_backends_give_the_numpy_map(scans, backend):
 
 @pytest.mark.parametrize("backend", ["vectorized", "warp"])
 def test_idle_devices_get_filter_states_of_their_own(scans, backend):
-    """A step leaves every device's filter state as views of the step's flat arrays; once a
-    device has been idle for IDLE_COMPACT_S, _compact_idle gives it copies (same values), so
-    that an idle device does not keep the arrays of the other devices of its last step alive."""
+    """A step leaves every device's filter state, online map and snapshot as views of the
+    step's arrays; once a device has been idle for IDLE_COMPACT_S, _compact_idle gives it
+    copies (same values), so that an idle device does not keep the arrays of the other
+    devices of its last step alive."""
     import gc
     import weakref
 
@@ -774,9 +775,27 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
                 work.append((d, vb, None))
             core._apply(work)
         idle, active = devices[:2], devices[2]
-        bases = [weakref.ref(d.filter.mixture.weights.base) for d in devices]
-        assert all(b() is not None for b in bases) and len({id(b()) for b in bases}) == 1
+
+        def arrays(d):
+            snap = d.snapshot
+            return [d.filter.mixture.weights, d.online._counters, snap.xy, snap.birth_ids]
+
+        def same_values(devices, mixtures, values):  # a function: its loop variables die
+            for d, ref, vals in zip(devices, mixtures, values, strict=True):
+                for name in ("weights", "means", "covs", "types", "birth_ids"):
+                    np.testing.assert_array_equal(
+                        getattr(d.filter.mixture, name), getattr(ref, name)
+                    )
+                for a, v in zip(arrays(d), vals, strict=True):
+                    np.testing.assert_array_equal(a, v)
+
+        bases = [[weakref.ref(a.base) for a in arrays(d)] for d in devices]
+        # one base per kind of array, the step's (no assert may hold one: they must die)
+        shared = [len({id(b[kind]()) for b in bases}) == 1 for kind in range(4)]
+        assert shared == [True] * 4 and all(b() is not None for b in bases[0])
+        assert len(devices[0].snapshot.xy) > 0
         before = [d.filter.mixture.copy() for d in devices]
+        values = [[a.copy() for a in arrays(d)] for d in devices]
         now = service_core.time.monotonic()
         for d in idle:
             d.stepped_at = now - service_core.IDLE_COMPACT_S
@@ -784,18 +803,54 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
         assert core._compact_idle() == 2
         assert core._compact_idle() == 0  # each is compacted once
         assert core._next_compact > now
-        for d, ref in zip(devices, before, strict=True):
-            for name in ("weights", "means", "covs", "types", "birth_ids"):
-                np.testing.assert_array_equal(getattr(d.filter.mixture, name), getattr(ref, name))
-        assert all(d.filter.mixture.weights.base is None for d in idle)
-        assert active.filter.mixture.weights.base is not None
+        same_values(devices, before, values)
+        assert all(a.base is None for d in idle for a in arrays(d))
+        assert all(a.base is not None for a in arrays(active))
         active.stepped_at = now - service_core.IDLE_COMPACT_S
         assert core._compact_idle() == 1
         gc.collect()
-        assert bases[0]() is None  # nothing holds the step's arrays any more
+        assert [b() is None for b in bases[0]] == [True] * 4  # nothing holds the step's arrays
     finally:
         core._executor.shutdown()
         core._chunk_pool.shutdown()
+
+
+def test_the_step_loop_compacts_idle_devices(scans, monkeypatch):
+    """The running step loop compacts a device that stopped sending (through quiesced, while
+    another device keeps stepping) and the device's map is unchanged by it."""
+    import asyncio
+
+    from radarmap.service import core as service_core
+    from radarmap.service.core import MappingCore
+    from radarmap.service.validation import validate_batch
+
+    monkeypatch.setattr(service_core, "IDLE_COMPACT_S", 0.05)
+    core = MappingCore(ServiceConfig(backend="vectorized", batch_linger_ms=0), None)
+
+    async def push(device_id: str, seq: int) -> None:
+        s = scans[seq % len(scans)]
+        vb = validate_batch(make_batch(device_id, seq, s.ue_xy, s.detections))
+        assert await core.accept(vb, want_future=True).future is True
+
+    async def main() -> None:
+        core.start()
+        for seq in range(1, 4):
+            await asyncio.gather(push("idle", seq), push("busy", seq))
+        idle = core.devices["idle"]
+        assert idle.filter.mixture.weights.base is not None
+        shown = idle.snapshot.xy.copy()
+        for seq in range(4, 40):
+            await push("busy", seq)
+            await asyncio.sleep(0.01)
+            if idle.filter.mixture.weights.base is None:
+                break
+        assert idle.filter.mixture.weights.base is None and idle.snapshot.xy.base is None
+        assert idle.online._counters.base is None
+        np.testing.assert_array_equal(idle.snapshot.xy, shown)
+        assert core.devices["busy"].filter.steps == seq
+        await core.drain_and_stop()
+
+    asyncio.run(main())
 
 
 def test_parallel_step_chunks_equal_stepping_each_device_alone(scans):
