@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -193,6 +194,88 @@ def parse_and_validate(
     raw = types_pb2.DetectionBatch()
     raw.ParseFromString(payload)
     return validate_batch(raw, path, max_detections)
+
+
+BULK_MIN = 8
+"""Fewer payloads than this are parsed one by one: the bulk's fixed cost is not repaid."""
+
+
+def parse_and_validate_many(
+    payloads: Sequence[bytes], path: str = "batch", max_detections: int = 1024
+) -> list[ValidBatch | DecodeError | ValidationError]:
+    """:func:`parse_and_validate` of each payload: its ValidBatch, or the DecodeError or
+    ValidationError it raises (the same error), in order.
+
+    When every payload is ``head + canonical records`` (the common case: what the SDK and
+    any protobuf library write for detections without covariances), the records of all of
+    them are checked in one pass over their concatenated tails (record tags, finite values,
+    range > 0), so a bulk costs a few array operations instead of a few per payload; each head
+    is still parsed by protobuf. Otherwise, and for fewer than BULK_MIN payloads, each payload
+    takes :func:`parse_and_validate` on its own; a payload with a bad value takes its checks
+    again for its error.
+    """
+    size = _RECORD.itemsize
+    starts = [p.find(_RECORD_START) for p in payloads]
+    counts = [(len(p) - start) // size for p, start in zip(payloads, starts, strict=True)]
+    if len(payloads) < BULK_MIN or not all(
+        start >= 0 and start + n * size == len(p)
+        for p, start, n in zip(payloads, starts, counts, strict=True)
+    ):
+        return [_outcome(p, path, max_detections) for p in payloads]
+    tails = b"".join([memoryview(p)[start:] for p, start in zip(payloads, starts, strict=True)])
+    n_all = len(tails) // size
+    if not (
+        tails[0::size] == b"\x2a" * n_all
+        and tails[1::size] == b"\x12" * n_all
+        and tails[2::size] == b"\x09" * n_all
+        and tails[_AZIMUTH_TAG_AT::size] == b"\x11" * n_all
+    ):
+        return [_outcome(p, path, max_detections) for p in payloads]
+    # (records, 2) [range, azimuth] of every payload, one strided view of the tails, copied
+    z_all = np.ndarray((n_all, 2), "<f8", tails, _RANGE_AT, (size, _AZIMUTH_AFTER_RANGE)).copy()
+    ends = np.cumsum(counts)
+    if math.isfinite(np.maximum.reduce(np.abs(z_all), axis=None)) and (
+        np.minimum.reduce(z_all[:, 0]) > 0
+    ):
+        good = [True] * len(payloads)
+    else:  # NaN compares False: a good record has a positive finite range, a finite azimuth
+        ok = (z_all[:, 0] > 0.0) & (z_all[:, 0] < math.inf) & (np.abs(z_all[:, 1]) < math.inf)
+        good = np.logical_and.reduceat(ok, ends - counts).tolist()
+    out: list = []
+    for payload, start, n, end, fine in zip(
+        payloads, starts, counts, ends.tolist(), good, strict=True
+    ):
+        head = types_pb2.DetectionBatch()
+        try:
+            head.ParseFromString(payload[:start])
+        except DecodeError:
+            out.append(_outcome(payload, path, max_detections))
+            continue
+        if len(head.detections):
+            out.append(_outcome(payload, path, max_detections))
+            continue
+        try:
+            ue_xy, timestamp_ns = _header_checks(head, path)
+            if n > max_detections:
+                raise ValidationError(
+                    f"{path}.detections", f"at most {max_detections} detections, got {n}"
+                )
+            z = z_all[end - n : end]
+            if not fine:
+                _check_detections(z, path)  # raises, naming the first bad record
+            out.append(ValidBatch(head.device_id, int(head.seq), ue_xy, z, timestamp_ns))
+        except ValidationError as exc:
+            out.append(exc)
+    return out
+
+
+def _outcome(
+    payload: bytes, path: str, max_detections: int
+) -> ValidBatch | DecodeError | ValidationError:
+    try:
+        return parse_and_validate(payload, path, max_detections)
+    except (DecodeError, ValidationError) as exc:
+        return exc
 
 
 def phd_config_from_proto(config: types_pb2.FilterConfig | None, path: str = "config") -> PhdConfig:

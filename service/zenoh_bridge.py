@@ -30,7 +30,7 @@ from google.protobuf.message import DecodeError
 
 from radarmap.service.config import ServiceConfig
 from radarmap.service.core import Device, MappingCore, MapSnapshot, ServiceError, snapshot_proto
-from radarmap.service.validation import ValidationError, parse_and_validate
+from radarmap.service.validation import ValidationError, parse_and_validate_many
 from radarmap_client.batches import map_key
 from radarmap_client.v1 import types_pb2
 
@@ -236,27 +236,25 @@ class ZenohBridge:
     # -- ingestion -------------------------------------------------------------------------
     def _rx_main(self, handler: Any) -> None:
         """rx thread: block for a sample (without the GIL), linger ``zenoh_rx_linger_ms`` for
-        more, then take every queued one (up to RX_BULK), decode and validate them, and hand
-        the bulk to the loop. Without the linger, samples spread in time arrive one per
-        bulk, and each costs a loop wake-up and a GIL hand-over of its own."""
-        decode = self._decode
+        more, then take every queued one (up to RX_BULK), decode and validate them as one
+        bulk, and hand the bulk to the loop. Without the linger, samples spread in time arrive
+        one per bulk, and each costs a loop wake-up and a GIL hand-over of its own."""
         try_recv = handler.try_recv
         inbox = self._inbox
         linger_s = self.cfg.zenoh_rx_linger_ms / 1000.0
         while True:
             try:
-                sample = handler.recv()
+                samples = [handler.recv()]
             except Exception:  # ZError: the subscriber was undeclared and the queue is empty
                 return
-            items = [decode(sample)]
             if linger_s > 0:
                 time.sleep(linger_s)
-            while len(items) < RX_BULK:
+            while len(samples) < RX_BULK:
                 sample = try_recv()
                 if sample is None:
                     break
-                items.append(decode(sample))
-            inbox.extend(items)
+                samples.append(sample)
+            inbox.extend(self._decode_many(samples))
             self._wake_loop()
 
     def _wake_loop(self) -> None:
@@ -267,33 +265,24 @@ class ZenohBridge:
             except RuntimeError:  # loop closed during shutdown
                 pass
 
-    def _on_sample(self, sample: Any) -> None:
-        """Callback form (one sample): decode and validate; hand the result to the loop."""
-        self._inbox.append(self._decode(sample))
-        self._wake_loop()
-
-    def _decode(self, sample: Any) -> tuple:
-        """Decode and validate one sample: ("ok", ValidBatch, payload bytes) or
-        ("drop", reason, detail)."""
-        key = str(sample.key_expr)
-        parts = key.split("/")
-        item: tuple
-        try:
-            payload = sample.payload.to_bytes()
-            batch = parse_and_validate(payload, "batch", self.cfg.max_detections)
-            if len(parts) != 5 or parts[3] != batch.device_id:
-                item = (
-                    "drop",
-                    "key_mismatch",
-                    f"key {key!r} != batch.device_id {batch.device_id!r}",
-                )
+    def _decode_many(self, samples: list[Any]) -> list[tuple]:
+        """Decode and validate samples (:func:`parse_and_validate_many`): per sample,
+        ("ok", ValidBatch, payload bytes) or ("drop", reason, detail)."""
+        keys = [str(sample.key_expr) for sample in samples]
+        payloads = [sample.payload.to_bytes() for sample in samples]
+        results = parse_and_validate_many(payloads, "batch", self.cfg.max_detections)
+        items = []
+        for key, payload, result in zip(keys, payloads, results, strict=True):
+            if isinstance(result, DecodeError):
+                items.append(("drop", "decode", f"{key}: {result}"))
+            elif isinstance(result, ValidationError):
+                items.append(("drop", "invalid", f"{key}: {result}"))
+            elif key.count("/") != 4 or key.split("/")[3] != result.device_id:
+                detail = f"key {key!r} != batch.device_id {result.device_id!r}"
+                items.append(("drop", "key_mismatch", detail))
             else:
-                item = ("ok", batch, payload)
-        except DecodeError as exc:
-            item = ("drop", "decode", f"{key}: {exc}")
-        except ValidationError as exc:
-            item = ("drop", "invalid", f"{key}: {exc}")
-        return item
+                items.append(("ok", result, payload))
+        return items
 
     def _drain(self) -> None:
         """Loop thread: the same ingestion path as gRPC pushes."""

@@ -17,14 +17,17 @@ from dataclasses import dataclass
 import grpc
 import numpy as np
 import pytest
+from google.protobuf.message import DecodeError
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from radarmap.service.config import ServiceConfig
 from radarmap.service.server import ServiceThread
 from radarmap.service.validation import (
+    BULK_MIN,
     ValidationError,
     parse_and_validate,
+    parse_and_validate_many,
     phd_config_from_proto,
     validate_batch,
 )
@@ -46,6 +49,8 @@ FUZZ = settings(
     derandomize=os.environ.get("CI") == "true",
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
+# equivalence checks of internal fast paths (not entry points): a tenth of the examples
+FUZZ_EQUIVALENCE = settings(FUZZ, max_examples=max(EXAMPLES // 10, 100))
 MAX_DETECTIONS = 8
 ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 CASES: Counter[str] = Counter()
@@ -227,17 +232,100 @@ def bridge():
     return ZenohBridge(None, ServiceConfig(max_detections=MAX_DETECTIONS), None)
 
 
+def same_outcome(a, b) -> None:
+    """Two results of parsing one payload: equal batches, or errors of one type and text."""
+    assert type(a) is type(b), (a, b)
+    if isinstance(a, Exception):
+        assert str(a) == str(b)
+        return
+    assert (a.device_id, a.seq, a.timestamp_ns) == (b.device_id, b.seq, b.timestamp_ns)
+    np.testing.assert_array_equal(a.ue_xy, b.ue_xy)
+    np.testing.assert_array_equal(a.detections, b.detections)
+    assert a.detections.dtype == b.detections.dtype == np.float64
+
+
+def one_by_one(payload: bytes):
+    try:
+        return parse_and_validate(payload, "batch", MAX_DETECTIONS)
+    except (DecodeError, ValidationError) as exc:
+        return exc
+
+
+@FUZZ_EQUIVALENCE
+@given(st.lists(st.one_of(payloads(), labelled_batches().map(lambda c: c[0].SerializeToString()))))
+def test_bulk_decode_equals_one_by_one(bulk):
+    """parse_and_validate_many (the Zenoh rx thread's bulk decode) decides every payload of
+    a bulk of malformed, invalid and valid ones exactly as parse_and_validate alone."""
+    CASES["parse_and_validate_many (bulks)"] += 1
+    got = parse_and_validate_many(bulk, "batch", MAX_DETECTIONS)
+    assert len(got) == len(bulk)
+    for payload, result in zip(bulk, got, strict=True):
+        same_outcome(one_by_one(payload), result)
+
+
+nonzero_finite = st.floats(-1e6, 1e6, allow_nan=False).filter(lambda v: v != 0.0)
+bad_nonzero = st.sampled_from([math.nan, math.inf, -math.inf, -1.0, -1e300, -0.0, 1e308])
+
+
+@st.composite
+def canonical_payloads(draw) -> bytes:
+    """A serialized batch of 1.. detections without covariances (the canonical records of
+    the bulk fast path), mostly valid, with any value at times: a bad range or azimuth, a bad
+    header field (0.0 values leave the canonical form, so some take the general path)."""
+    n = draw(st.integers(1, MAX_DETECTIONS + 1))
+
+    def value(good: st.SearchStrategy) -> float:  # 0.0 is left off the wire: not canonical
+        return draw(good if draw(st.integers(0, 19)) else bad_nonzero)
+
+    dets = [(value(positive), value(nonzero_finite)) for _ in range(n)]
+    ident = draw(st.one_of(good_ids, good_ids, good_ids, any_ids))
+    pose = (value(nonzero_finite), draw(finite))
+    b = make_batch(ident, draw(u64), pose, dets, draw(st.integers(0, 2**62)))
+    if draw(st.integers(0, 9)) == 0:
+        b.timestamp.nanos = draw(st.sampled_from([-1, 1_000_000_000]))
+    return b.SerializeToString()
+
+
+@FUZZ_EQUIVALENCE
+@given(st.lists(canonical_payloads(), min_size=BULK_MIN, max_size=3 * BULK_MIN))
+def test_bulk_fast_path_equals_one_by_one(bulk):
+    """Bulks of canonical payloads (the bulk fast path) with bad values and headers among
+    them: every payload decided as by parse_and_validate alone."""
+    CASES["parse_and_validate_many (canonical bulks)"] += 1
+    got = parse_and_validate_many(bulk, "batch", MAX_DETECTIONS)
+    for payload, result in zip(bulk, got, strict=True):
+        same_outcome(one_by_one(payload), result)
+
+
+def test_bulk_fast_path_is_taken():
+    """A bulk of valid canonical payloads is read in one pass: the batches' detections are
+    rows of one array (one copy for the bulk)."""
+    bulk = [
+        make_batch(f"ue{i}", i + 1, (1.0, 2.0), [(2.0 + i, 0.5), (3.0, -0.5)]).SerializeToString()
+        for i in range(BULK_MIN)
+    ]
+    got = parse_and_validate_many(bulk, "batch", MAX_DETECTIONS)
+    assert len({id(r.detections.base) for r in got}) == 1 and got[0].detections.base is not None
+    for payload, result in zip(bulk, got, strict=True):
+        same_outcome(one_by_one(payload), result)
+    assert parse_and_validate_many(bulk[:-1], "batch", MAX_DETECTIONS)[0].detections.base is None
+
+
 @FUZZ
-@given(payload=payloads(), key_id=any_ids)
-def test_zenoh_decode_drops_malformed_samples(bridge, payload, key_id):
-    CASES["zenoh _decode"] += 1
-    item = bridge._decode(FakeSample(f"radarmap/v1/ue/{key_id}/detections", FakePayload(payload)))
-    assert item[0] in ("ok", "drop")
-    if item[0] == "ok":
-        assert item[1].device_id == key_id
-        assert np.isfinite(item[1].detections).all()
-    else:
-        assert item[1] in ("decode", "invalid", "key_mismatch")
+@given(st.lists(st.tuples(payloads(), any_ids), min_size=1, max_size=3))
+def test_zenoh_decode_drops_malformed_samples(bridge, samples):
+    CASES["zenoh _decode_many (samples)"] += len(samples)
+    items = bridge._decode_many(
+        [FakeSample(f"radarmap/v1/ue/{key_id}/detections", FakePayload(p)) for p, key_id in samples]
+    )
+    assert len(items) == len(samples)
+    for item, (_, key_id) in zip(items, samples, strict=True):
+        assert item[0] in ("ok", "drop")
+        if item[0] == "ok":
+            assert item[1].device_id == key_id
+            assert np.isfinite(item[1].detections).all()
+        else:
+            assert item[1] in ("decode", "invalid", "key_mismatch")
 
 
 config_fields = st.fixed_dictionaries(
