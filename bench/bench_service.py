@@ -364,6 +364,7 @@ def _service_config(args, k: int, **transport) -> ServiceConfig:
         batch_min_devices=args.min_devices,
         step_threads=args.step_threads,
         pipeline_steps=args.pipeline,
+        gc_young_threshold=args.gc_young_threshold,
         **transport,
     )
 
@@ -635,6 +636,12 @@ def main() -> int:
         type=int,
         default=ServiceConfig.step_threads,
         help="the service's step_threads",
+    )
+    p.add_argument(
+        "--gc-young-threshold",
+        type=int,
+        default=ServiceConfig.gc_young_threshold,
+        help="the service's gc_young_threshold (0: Python's own)",
     )
     p.add_argument(
         "--generators", type=int, default=1, help="load generator processes (zenoh mode)"

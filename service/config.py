@@ -56,6 +56,7 @@ class ServiceConfig:
     max_batch_devices: int = 4096
     step_threads: int = 1  # >1: large steps in parallel chunks (numpy backends)
     pipeline_steps: bool = True  # filter step k + 1 while step k is recorded
+    gc_young_threshold: int = 10000  # the garbage collector's generation-0 threshold; 0: Python's
     shutdown_grace_s: float = 10.0
     log_level: str = "INFO"
     log_json: bool = True
@@ -90,6 +91,8 @@ class ServiceConfig:
         ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1")
+        if self.gc_young_threshold < 0:
+            raise ValueError("gc_young_threshold: must be >= 0")
         for name in (
             "zenoh_map_interval_ms",
             "zenoh_rx_linger_ms",
@@ -153,6 +156,10 @@ _HELP = {
     "every step with --no-pipeline-steps, take turns). On the 2-core CPU machine, "
     "1 000 Zenoh UEs over two partitions: p99 58-85 ms with it, 168-185 ms without; unary gRPC "
     "within the noise (bench/RESULTS.md)",
+    "gc_young_threshold": "threshold of the cyclic garbage collector's youngest generation, "
+    "set when the service starts (Python's default: 700; 0 keeps the process's setting). A "
+    "step allocates thousands of short-lived objects, so 700 runs a collection every few "
+    "hundred devices recorded; objects alive at start-up are frozen out of collections too",
     "shutdown_grace_s": "on SIGTERM: grace period for in-flight RPCs",
     "log_level": "log level (DEBUG, INFO, WARNING, ...)",
     "log_json": "structured JSON logs on stderr (false: plain text)",

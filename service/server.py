@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import logging
 import os
 import signal
@@ -137,6 +138,8 @@ class Service:
         if self.store is None:
             await server.start()
         await self.loop.run_in_executor(self.core._executor, self.core.warm_up)
+        if cfg.gc_young_threshold:
+            tune_gc(cfg.gc_young_threshold)
         for name in ("", SERVICE_NAME):
             await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
         host = cfg.grpc_address.rsplit(":", 1)[0]
@@ -359,6 +362,16 @@ class Service:
             self.bridge.close()
         s = self.core.stats
         log.info("stopped", extra={"accepted": s.accepted, "applied": s.applied})
+
+
+def tune_gc(young_threshold: int) -> None:
+    """Set the garbage collector's generation-0 threshold (the older generations keep
+    theirs) and freeze every object alive now (modules, the warmed-up backend) out of later
+    collections: the service's objects die young or live for long, and a full collection
+    would otherwise walk the ~140 000 objects of its imports every time."""
+    gc.collect()  # garbage cycles frozen now would never be freed
+    gc.freeze()
+    gc.set_threshold(young_threshold, *gc.get_threshold()[1:])
 
 
 async def run(cfg: ServiceConfig, install_signals: bool = True) -> int:

@@ -708,6 +708,28 @@ def test_config_accepts_the_vectorized_backend_and_checks_the_zenoh_intervals():
     assert ServiceConfig(zenoh_rx_linger_ms=0).validate().zenoh_rx_linger_ms == 0
 
 
+def test_the_started_service_sets_the_young_gc_threshold():
+    """gc_young_threshold is applied once the service is ready (0 leaves the process's
+    setting); a negative one is refused, naming the setting."""
+    import gc
+
+    with pytest.raises(ValueError, match="gc_young_threshold"):
+        ServiceConfig(gc_young_threshold=-1).validate()
+    before = gc.get_threshold()
+    try:
+        gc.set_threshold(700, *before[1:])
+        cfg = ServiceConfig(grpc_address="127.0.0.1:0", zenoh_mode="off", gc_young_threshold=0)
+        with ServiceThread(cfg):
+            assert gc.get_threshold() == (700, *before[1:])
+        frozen = gc.get_freeze_count()
+        cfg.gc_young_threshold = 12345
+        with ServiceThread(cfg):
+            assert gc.get_threshold() == (12345, *before[1:])
+            assert gc.get_freeze_count() > frozen
+    finally:
+        gc.set_threshold(*before)
+
+
 def _online_map_via_service(backend, scans):
     cfg = ServiceConfig(grpc_address="127.0.0.1:0", zenoh_mode="off", backend=backend)
     with ServiceThread(cfg) as svc, RadarmapClient(svc.target, timeout_s=30) as c:
