@@ -6,7 +6,8 @@ online maps, snapshots) for N devices with one pending batch each, no transport.
 Batches are bench_service's load (the corridor fleet of radarmap.service.uesim, 30 detections
 per batch padded with clutter), validated as the service does; the first half of the steps
 warms the filters up (their mixtures grow to steady size), the second half is timed. Prints
-wall and CPU time per UE-step and UE-steps/s per N.
+wall and CPU time per UE-step (and the wall time of its two stages, the filter step and the
+record) and UE-steps/s per N.
 """
 
 from __future__ import annotations
@@ -60,8 +61,13 @@ def run(n_devices: int, steps: int, backend: str, preset: str, step_threads: int
         for batches in work[: steps // 2]:
             core._apply(batches)
         wall, cpu = time.perf_counter(), time.process_time()
+        step_s = 0.0
         for batches in work[steps // 2 :]:
-            core._apply(batches)
+            t0 = time.perf_counter()
+            stepped, errors = core._step(batches)  # the two worker stages of _apply, timed
+            step_s += time.perf_counter() - t0
+            core._record(stepped)
+            assert not errors, errors
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     finally:
         bench.close()
@@ -74,6 +80,8 @@ def run(n_devices: int, steps: int, backend: str, preset: str, step_threads: int
         "step_threads": step_threads,
         "wall_us_per_ue_step": round(wall / n * 1e6, 1),
         "cpu_us_per_ue_step": round(cpu / n * 1e6, 1),
+        "step_us_per_ue_step": round(step_s / n * 1e6, 1),  # the filter stage (wall)
+        "record_us_per_ue_step": round((wall - step_s) / n * 1e6, 1),  # the record stage
         "ue_steps_per_s": round(n / wall),
         "mean_components": round(components, 1),
     }
@@ -87,11 +95,13 @@ def main() -> None:
     p.add_argument("--preset", default="paper")
     p.add_argument("--step-threads", type=int, default=1)
     args = p.parse_args()
-    print("| devices | us per UE-step (wall) | CPU us | UE-steps/s | components per UE |")
-    print("|---:|---:|---:|---:|---:|")
+    print("| devices | us per UE-step (wall) | of which step | record | CPU us | UE-steps/s |"
+          " components per UE |")  # fmt: skip
+    print("|---:|---:|---:|---:|---:|---:|---:|")
     for n in args.devices:
         r = run(n, args.steps, args.backend, args.preset, args.step_threads)
-        print(f"| {n} | {r['wall_us_per_ue_step']} | {r['cpu_us_per_ue_step']} |"
+        print(f"| {n} | {r['wall_us_per_ue_step']} | {r['step_us_per_ue_step']} |"
+              f" {r['record_us_per_ue_step']} | {r['cpu_us_per_ue_step']} |"
               f" {r['ue_steps_per_s']} | {r['mean_components']} |", flush=True)  # fmt: skip
         print(json.dumps(r), flush=True)
 

@@ -214,10 +214,12 @@ def parse_and_validate_many(
     takes :func:`parse_and_validate` on its own; a payload with a bad value takes its checks
     again for its error.
     """
+    if len(payloads) < BULK_MIN:
+        return [_outcome(p, path, max_detections) for p in payloads]
     size = _RECORD.itemsize
     starts = [p.find(_RECORD_START) for p in payloads]
     counts = [(len(p) - start) // size for p, start in zip(payloads, starts, strict=True)]
-    if len(payloads) < BULK_MIN or not all(
+    if not all(
         start >= 0 and start + n * size == len(p)
         for p, start, n in zip(payloads, starts, counts, strict=True)
     ):
