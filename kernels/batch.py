@@ -28,7 +28,7 @@ from radarmap.filter.mixture import GaussianMixture
 from radarmap.filter.phd import (
     BatchStepResult,
     FilterState,
-    StepResult,
+    FlatBatchStepper,
     batch_inputs,
     segment_offsets,
 )
@@ -944,7 +944,7 @@ class DeviceMixtureBatch:
         return new, DeviceStepOutput(post_count, n_birth, gated)
 
 
-class WarpBatchStepper:
+class WarpBatchStepper(FlatBatchStepper):
     """One EK-PHD step for any number of UEs on a Warp device, with the contract of
     :meth:`radarmap.filter.phd.NumpyBatchStepper.step` (states advanced in place).
     """
@@ -965,22 +965,14 @@ class WarpBatchStepper:
         self.capacity = StepCapacity()  # learnt over calls
         init_warp()
 
-    def step(
-        self,
-        states: Sequence[FilterState],
-        ue_xy: np.ndarray,
-        detections: Sequence[np.ndarray],
-    ) -> list[StepResult]:
-        """Advance every state by one step: UE b is at ``ue_xy[b]`` with ``detections[b]``."""
-        return self.step_batch(states, ue_xy, detections).split()
-
     def step_batch(
         self,
         states: Sequence[FilterState],
         ue_xy: np.ndarray,
         detections: Sequence[np.ndarray],
     ) -> BatchStepResult:
-        """:meth:`step` with its results in flat form."""
+        """Advance every state by one step (UE b at ``ue_xy[b]`` with ``detections[b]``);
+        the results in flat form."""
         ue_xy, dets = batch_inputs(states, ue_xy, detections)
         n_det = np.fromiter((len(z) for z in dets), np.int64, len(dets))
         det_off = segment_offsets(n_det)

@@ -6,6 +6,7 @@ keep many of them and a batched stepper (``radarmap.kernels``) can advance many 
 batched stepper that the Warp one must match.
 """
 
+from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -108,6 +109,29 @@ class BatchStepResult:
             np.concatenate([r.gated for r in results] + [np.zeros(0, dtype=bool)]),
             segment_offsets(np.fromiter((len(r.gated) for r in results), np.int64, n)),
         )
+
+
+class FlatBatchStepper(ABC):
+    """A batched stepper whose native result is flat (:class:`BatchStepResult`): subclasses
+    implement ``step_batch``; :meth:`step` is its result split per UE."""
+
+    def step(
+        self,
+        states: Sequence[FilterState],
+        ue_xy: np.ndarray,
+        detections: Sequence[np.ndarray],
+    ) -> list[StepResult]:
+        """Advance every state by one step: UE b is at ``ue_xy[b]`` with ``detections[b]``."""
+        return self.step_batch(states, ue_xy, detections).split()
+
+    @abstractmethod
+    def step_batch(
+        self,
+        states: Sequence[FilterState],
+        ue_xy: np.ndarray,
+        detections: Sequence[np.ndarray],
+    ) -> BatchStepResult:
+        """Advance every state by one step; the results in flat form."""
 
 
 def step_batch(

@@ -29,7 +29,7 @@ from radarmap.filter.models import RangeBearingModel, ReflectorTransition, wrap_
 from radarmap.filter.phd import (
     BatchStepResult,
     FilterState,
-    StepResult,
+    FlatBatchStepper,
     batch_inputs,
     segment_offsets,
 )
@@ -148,7 +148,7 @@ def _greedy_heads(src: np.ndarray, dst: np.ndarray, n: int) -> np.ndarray:
     return np.where(status == 1, head, first)
 
 
-class VectorizedBatchStepper:
+class VectorizedBatchStepper(FlatBatchStepper):
     """One EK-PHD step (Sec. III) for any number of UEs at once; equal to NumpyBatchStepper.
 
     Over flat arrays of all UEs (component rows i with UE b(i), detection rows j with UE b(j)):
@@ -178,22 +178,14 @@ class VectorizedBatchStepper:
         self.reflector = ReflectorTransition(c.reflector_jacobian)
         self.birth = MeasurementDrivenBirth(c.measurement_cov, c.birth_weight)
 
-    def step(
-        self,
-        states: Sequence[FilterState],
-        ue_xy: np.ndarray,
-        detections: Sequence[np.ndarray],
-    ) -> list[StepResult]:
-        """Advance every state by one step: UE b is at ``ue_xy[b]`` with ``detections[b]``."""
-        return self.step_batch(states, ue_xy, detections).split()
-
     def step_batch(
         self,
         states: Sequence[FilterState],
         ue_xy: np.ndarray,
         detections: Sequence[np.ndarray],
     ) -> BatchStepResult:
-        """:meth:`step` with its results in flat form."""
+        """Advance every state by one step (UE b at ``ue_xy[b]`` with ``detections[b]``);
+        the results in flat form."""
         ue, z_list = batch_inputs(states, ue_xy, detections)
         n_ues = len(ue)
         if n_ues == 0:
