@@ -991,6 +991,7 @@ class WarpBatchStepper(FlatBatchStepper):
         # UE b's rows off[b]:off[b + 1] of the new state: its posterior, then its births
         n_rows = np.diff(off)
         n_post = out.posterior_count.numpy().astype(np.int64)
+        n_birth_rows = n_rows - n_post  # two per birth: a reflector and a scatterer
         owner = np.repeat(np.arange(len(states)), n_rows)
         is_posterior = np.arange(len(flat)) - off[owner] < n_post[owner]
         result = BatchStepResult(
@@ -999,12 +1000,12 @@ class WarpBatchStepper(FlatBatchStepper):
             flat.select(is_posterior),
             segment_offsets(n_post),
             flat.select(~is_posterior),
-            segment_offsets(n_rows - n_post),
+            segment_offsets(n_birth_rows),
             out.gated.numpy().astype(bool),
             det_off,
         )
         # Python ints for the per-UE slicing (cheaper than numpy scalars)
-        bounds, born = off.tolist(), ((n_rows - n_post) // 2).tolist()
+        bounds, born = off.tolist(), (n_birth_rows // 2).tolist()
         xy = list(ue_xy)  # rows of batch_inputs' own copy, shared by the states and the result
         for b, state in enumerate(states):
             state.mixture = flat.select(slice(bounds[b], bounds[b + 1]))

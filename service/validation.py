@@ -165,35 +165,57 @@ def parse_and_validate(
     start = payload.find(_RECORD_START)
     if start >= 0 and (len(payload) - start) % _RECORD.itemsize == 0:
         n = (len(payload) - start) // _RECORD.itemsize
-        step = _RECORD.itemsize
-        if (
-            payload[start::step] == b"\x2a" * n
-            and payload[start + 1 :: step] == b"\x12" * n
-            and payload[start + 2 :: step] == b"\x09" * n
-            and payload[start + _AZIMUTH_TAG_AT :: step] == b"\x11" * n
-        ):
-            head = types_pb2.DetectionBatch()
-            try:
-                head.ParseFromString(payload[:start])
-                parsed = len(head.detections) == 0
-            except DecodeError:
-                parsed = False
-            if parsed:
-                ue_xy, timestamp_ns = _header_checks(head, path)
-                if n > max_detections:
-                    raise ValidationError(
-                        f"{path}.detections", f"at most {max_detections} detections, got {n}"
-                    )
-                # (M, 2) [range, azimuth] read straight from the records (one strided,
-                # unaligned view of the payload, copied)
-                z = np.ndarray(
-                    (n, 2), "<f8", payload, start + _RANGE_AT, (step, _AZIMUTH_AFTER_RANGE)
-                ).copy()
-                _check_detections(z, path)
-                return ValidBatch(head.device_id, int(head.seq), ue_xy, z, timestamp_ns)
+        if _canonical_records(payload, start, n):
+            z = _record_values(payload, start, n)
+            batch = _batch_from_head(payload, start, z, path, max_detections, checked=False)
+            if batch is not None:
+                return batch
     raw = types_pb2.DetectionBatch()
     raw.ParseFromString(payload)
     return validate_batch(raw, path, max_detections)
+
+
+def _canonical_records(buf: bytes, start: int, n: int) -> bool:
+    """Whether ``buf`` from ``start`` is exactly n canonical detection records (``_RECORD``:
+    their tag and length bytes)."""
+    size = _RECORD.itemsize
+    return (
+        buf[start::size] == b"\x2a" * n
+        and buf[start + 1 :: size] == b"\x12" * n
+        and buf[start + 2 :: size] == b"\x09" * n
+        and buf[start + _AZIMUTH_TAG_AT :: size] == b"\x11" * n
+    )
+
+
+def _record_values(buf: bytes, start: int, n: int) -> np.ndarray:
+    """(n, 2) [range, azimuth] of the n records of ``buf`` from ``start``, read straight from
+    them (one strided, unaligned view, copied)."""
+    strides = (_RECORD.itemsize, _AZIMUTH_AFTER_RANGE)
+    return np.ndarray((n, 2), "<f8", buf, start + _RANGE_AT, strides).copy()
+
+
+def _batch_from_head(
+    payload: bytes, start: int, z: np.ndarray, path: str, max_detections: int, checked: bool
+) -> ValidBatch | None:
+    """The fast path's batch: ``payload[:start]`` parsed as the head, ``z`` its detections
+    (the canonical records from ``start``; ``checked``: already known finite with range > 0).
+    None when the head is not a whole DetectionBatch without detections (the general path
+    decides). Raises ValidationError."""
+    head = types_pb2.DetectionBatch()
+    try:
+        head.ParseFromString(payload[:start])
+    except DecodeError:
+        return None
+    if len(head.detections):
+        return None
+    ue_xy, timestamp_ns = _header_checks(head, path)
+    if len(z) > max_detections:
+        raise ValidationError(
+            f"{path}.detections", f"at most {max_detections} detections, got {len(z)}"
+        )
+    if not checked:
+        _check_detections(z, path)  # raises, naming the first bad record
+    return ValidBatch(head.device_id, int(head.seq), ue_xy, z, timestamp_ns)
 
 
 BULK_MIN = 8
@@ -226,15 +248,9 @@ def parse_and_validate_many(
         return [_outcome(p, path, max_detections) for p in payloads]
     tails = b"".join([memoryview(p)[start:] for p, start in zip(payloads, starts, strict=True)])
     n_all = len(tails) // size
-    if not (
-        tails[0::size] == b"\x2a" * n_all
-        and tails[1::size] == b"\x12" * n_all
-        and tails[2::size] == b"\x09" * n_all
-        and tails[_AZIMUTH_TAG_AT::size] == b"\x11" * n_all
-    ):
+    if not _canonical_records(tails, 0, n_all):
         return [_outcome(p, path, max_detections) for p in payloads]
-    # (records, 2) [range, azimuth] of every payload, one strided view of the tails, copied
-    z_all = np.ndarray((n_all, 2), "<f8", tails, _RANGE_AT, (size, _AZIMUTH_AFTER_RANGE)).copy()
+    z_all = _record_values(tails, 0, n_all)  # every payload's records
     ends = np.cumsum(counts)
     if math.isfinite(np.maximum.reduce(np.abs(z_all), axis=None)) and (
         np.minimum.reduce(z_all[:, 0]) > 0
@@ -247,27 +263,14 @@ def parse_and_validate_many(
     for payload, start, n, end, fine in zip(
         payloads, starts, counts, ends.tolist(), good, strict=True
     ):
-        head = types_pb2.DetectionBatch()
         try:
-            head.ParseFromString(payload[:start])
-        except DecodeError:
-            out.append(_outcome(payload, path, max_detections))
-            continue
-        if len(head.detections):
-            out.append(_outcome(payload, path, max_detections))
-            continue
-        try:
-            ue_xy, timestamp_ns = _header_checks(head, path)
-            if n > max_detections:
-                raise ValidationError(
-                    f"{path}.detections", f"at most {max_detections} detections, got {n}"
-                )
-            z = z_all[end - n : end]
-            if not fine:
-                _check_detections(z, path)  # raises, naming the first bad record
-            out.append(ValidBatch(head.device_id, int(head.seq), ue_xy, z, timestamp_ns))
+            batch = _batch_from_head(
+                payload, start, z_all[end - n : end], path, max_detections, checked=fine
+            )
         except ValidationError as exc:
             out.append(exc)
+            continue
+        out.append(batch if batch is not None else _outcome(payload, path, max_detections))
     return out
 
 

@@ -140,13 +140,12 @@ def step_batch(
     ue_xy: np.ndarray,
     detections: Sequence[np.ndarray],
 ) -> BatchStepResult:
-    """One step of a batched stepper in flat form: its own ``step_batch`` where it has one
-    (the vectorised and Warp steppers produce the flat form natively), else its per-UE
-    ``step`` results concatenated (any object with the :meth:`NumpyBatchStepper.step`
-    contract is a stepper)."""
-    native = getattr(stepper, "step_batch", None)
-    if native is not None:
-        return native(states, ue_xy, detections)
+    """One step of a batched stepper in flat form: a :class:`FlatBatchStepper`'s own
+    ``step_batch`` (the vectorised and Warp steppers produce the flat form natively), else
+    its per-UE ``step`` results concatenated (any object with the
+    :meth:`NumpyBatchStepper.step` contract is a stepper)."""
+    if isinstance(stepper, FlatBatchStepper):
+        return stepper.step_batch(states, ue_xy, detections)
     return BatchStepResult.concatenate(stepper.step(states, ue_xy, detections))
 
 
