@@ -203,6 +203,17 @@ class Device:
             self.history.append(kept)
             self.snapshot = snap
 
+    def compact_history(self) -> bool:
+        """Give the history rows arrays of their own (a step records them as views of its
+        table of every device stepped with it); whether they were views."""
+        if not self.history or self.history[-1][2].base is None:  # rows are compacted in order
+            return False
+        rows = [(row[0], *(a.copy() for a in row[1:])) for row in self.history]
+        with self.lock:
+            self.history.clear()
+            self.history.extend(rows)
+        return True
+
     # -- any thread ----------------------------------------------------------------------
     def map_proto(self, view: int) -> types_pb2.DeviceMap:
         """The device's map; MAP_VIEW_FULL runs the post-processing over the history."""
@@ -269,7 +280,9 @@ def record_steps(
         result.steps, result.ue_xy, result.posterior, np.diff(result.posterior_bounds)
     )
     present, shown = OnlineMap.update_table([d.online for d, _ in items], table)
-    kept = table.select(present).split_rows()  # copies: the history keeps them for long
+    # views, like the snapshot's: copying each device's rows cost more than the rest of the
+    # record stage's per-device work; an idle device gets copies (MappingCore._compact_idle)
+    kept = table.select(present).split_rows(copy=False)
     views = table.select(shown).split_rows(copy=False)  # replaced at the device's next step
     updated = []
     for (device, batch), k, v in zip(items, kept, views, strict=True):
@@ -787,11 +800,12 @@ class MappingCore:
 
     def _compact_idle(self) -> int:
         """While no step is filtered or recorded (:meth:`quiesced`): give every device idle
-        for IDLE_COMPACT_S a filter state, online map and snapshot of its own arrays; the
-        number of devices compacted. A step leaves them as views of its arrays of every device
-        stepped in it (copying them per device would cost each step ~12 copies per device),
-        which a device's next step replaces; so an idle device would keep its last step's
-        arrays of every device alive."""
+        for IDLE_COMPACT_S a filter state, online map, snapshot and history of its own arrays;
+        the number of devices compacted. A step leaves them as views of its arrays of every
+        device stepped in it (copying them per device would cost each step ~17 copies per
+        device). An active device's next step replaces the first three, and its history rows
+        age out with those of the devices stepped with it; an idle device would keep its last
+        step's arrays, and its history's, of every device alive."""
         now = time.monotonic()
         self._next_compact = now + IDLE_COMPACT_S
         compacted = 0
@@ -803,6 +817,7 @@ class MappingCore:
             if views:
                 device.filter.mixture = mixture.copy()
             views |= device.online.compact()
+            views |= device.compact_history()
             if snapshot is not None:
                 with device.lock:
                     device.snapshot = snapshot

@@ -772,10 +772,10 @@ def test_batched_backends_give_the_numpy_map(scans, backend):
 
 @pytest.mark.parametrize("backend", ["vectorized", "warp"])
 def test_idle_devices_get_filter_states_of_their_own(scans, backend):
-    """A step leaves every device's filter state, online map and snapshot as views of the
-    step's arrays; once a device has been idle for IDLE_COMPACT_S, _compact_idle gives it
-    copies (same values), so that an idle device does not keep the arrays of the other
-    devices of its last step alive."""
+    """A step leaves every device's filter state, online map, snapshot and history row as
+    views of the step's arrays; once a device has been idle for IDLE_COMPACT_S, _compact_idle
+    gives it copies (same values), so that an idle device does not keep the arrays of the
+    other devices of its steps alive."""
     import gc
     import weakref
 
@@ -800,7 +800,8 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
 
         def arrays(d):
             snap = d.snapshot
-            return [d.filter.mixture.weights, d.online._counters, snap.xy, snap.birth_ids]
+            row = d.history[-1]
+            return [d.filter.mixture.weights, d.online._counters, snap.xy, snap.birth_ids, row[4]]
 
         def same_values(devices, mixtures, values):  # a function: its loop variables die
             for d, ref, vals in zip(devices, mixtures, values, strict=True):
@@ -813,11 +814,18 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
 
         bases = [[weakref.ref(a.base) for a in arrays(d)] for d in devices]
         # one base per kind of array, the step's (no assert may hold one: they must die)
-        shared = [len({id(b[kind]()) for b in bases}) == 1 for kind in range(4)]
-        assert shared == [True] * 4 and all(b() is not None for b in bases[0])
+        shared = [len({id(b[kind]()) for b in bases}) == 1 for kind in range(5)]
+        assert shared == [True] * 5 and all(b() is not None for b in bases[0])
         assert len(devices[0].snapshot.xy) > 0
         before = [d.filter.mixture.copy() for d in devices]
         values = [[a.copy() for a in arrays(d)] for d in devices]
+
+        def rows_of(devices):  # every history row's values, as plain lists
+            return [[[np.asarray(a).tolist() for a in row] for row in d.history] for d in devices]
+
+        history = rows_of(devices)
+        history_bases = [weakref.ref(row[2].base) for d in devices for row in d.history]
+        assert len(history_bases) == 3 * 6
         now = service_core.time.monotonic()
         for d in idle:
             d.stepped_at = now - service_core.IDLE_COMPACT_S
@@ -831,7 +839,9 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
         active.stepped_at = now - service_core.IDLE_COMPACT_S
         assert core._compact_idle() == 1
         gc.collect()
-        assert [b() is None for b in bases[0]] == [True] * 4  # nothing holds the step's arrays
+        assert [b() is None for b in bases[0]] == [True] * 5  # nothing holds the step's arrays
+        assert [b() is None for b in history_bases] == [True] * len(history_bases)  # nor earlier
+        assert rows_of(devices) == history
     finally:
         core._executor.shutdown()
         core._chunk_pool.shutdown()
