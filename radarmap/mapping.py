@@ -24,6 +24,7 @@ from radarmap.filter.config import PhdConfig
 from radarmap.filter.mixture import GaussianMixture
 from radarmap.filter.models import wrap_angle
 from radarmap.landmark import LandmarkType
+from radarmap.rows import row_index, take_rows
 
 
 @dataclass(slots=True)
@@ -43,14 +44,15 @@ class LandmarkEstimates:
 
     def select(self, rows: np.ndarray) -> "LandmarkEstimates":
         """The estimates of ``rows`` (indices or a boolean mask) at the same step."""
+        rows = row_index(rows, len(self.birth_ids))
         return LandmarkEstimates(
             self.step,
             self.ue_xy,
-            self.birth_ids[rows],
-            self.types[rows],
-            self.xy[rows],
-            self.covs[rows],
-            self.weights[rows],
+            take_rows(self.birth_ids, rows),
+            take_rows(self.types, rows),
+            take_rows(self.xy, rows),
+            take_rows(self.covs, rows),
+            take_rows(self.weights, rows),
         )
 
     def to_dict(self) -> dict:
@@ -124,15 +126,16 @@ class LandmarkTable:
 
     def select(self, rows: np.ndarray) -> "LandmarkTable":
         """The table of ``rows`` (a boolean mask, or indices whose owners do not decrease)."""
+        rows = row_index(rows, len(self.owner))
         return LandmarkTable(
             self.steps,
             self.ue_xy,
-            self.owner[rows],
-            self.birth_ids[rows],
-            self.types[rows],
-            self.xy[rows],
-            self.covs[rows],
-            self.weights[rows],
+            take_rows(self.owner, rows),
+            take_rows(self.birth_ids, rows),
+            take_rows(self.types, rows),
+            take_rows(self.xy, rows),
+            take_rows(self.covs, rows),
+            take_rows(self.weights, rows),
         )
 
     def split(self) -> list[LandmarkEstimates]:
@@ -233,8 +236,8 @@ def extract_landmark_table_flat(
         owner=owner[heads],
         birth_ids=birth_ids[heads],
         types=types[heads].astype(np.int8, copy=False),
-        xy=posterior.means.reshape(-1, 2)[heads],
-        covs=posterior.covs.reshape(-1, 2, 2)[heads],
+        xy=take_rows(posterior.means.reshape(-1, 2), heads),
+        covs=take_rows(posterior.covs.reshape(-1, 2, 2), heads),
         weights=summed,
     )
 
@@ -457,6 +460,8 @@ class OnlineMap:
     _TYPE_WEIGHT = slice(1, 1 + len(LandmarkType))
     _REFERENCE, _LOW, _HIGH = (1 + len(LandmarkType) + k for k in range(3))
     _COLUMNS = 4 + len(LandmarkType)
+    _NEW_ROW = np.zeros(_COLUMNS)  # a birth's counters before its first step
+    _NEW_ROW[_REFERENCE] = np.nan  # no bearing before the first sample
 
     def __init__(self, config: PhdConfig | None = None) -> None:
         self.config = config or PhdConfig()
@@ -525,12 +530,13 @@ class OnlineMap:
         else:  # any other order (e.g. a selection in another order): sort
             births, first, inverse = np.unique(row_key, return_index=True, return_inverse=True)
             order = np.argsort(keys, kind="stable")
-        counters = np.zeros((len(births), OnlineMap._COLUMNS))
-        counters[:, OnlineMap._REFERENCE] = np.nan  # no bearing before the first sample
         if len(live):
             pos = np.minimum(np.searchsorted(live_key, births), len(live) - 1)
-            known = live_key[pos] == births
-            counters[known] = np.concatenate([m._counters for m in maps])[pos[known]]
+            counters = take_rows(np.concatenate([m._counters for m in maps]), pos)
+            new_birth = live_key[pos] != births
+            counters[new_birth] = OnlineMap._NEW_ROW
+        else:
+            counters = np.tile(OnlineMap._NEW_ROW, (len(births), 1))
         samples = counters[:, OnlineMap._SAMPLES]  # views: updated in place
         type_weight = counters[:, OnlineMap._TYPE_WEIGHT]
         reference = counters[:, OnlineMap._REFERENCE]
@@ -543,7 +549,7 @@ class OnlineMap:
         row_present = present[inverse]
         np.add.at(type_weight, (inverse[row_present], types[row_present]), weights[row_present])
         seen_at = first[present]
-        sight = xy[seen_at] - table.ue_xy[row_owner[seen_at]]
+        sight = take_rows(xy, seen_at) - take_rows(table.ue_xy, row_owner[seen_at])
         bearing = np.arctan2(sight[:, 1], sight[:, 0])
         ref = np.where(np.isnan(reference[present]), bearing, reference[present])
         relative = wrap_angle(bearing - ref)

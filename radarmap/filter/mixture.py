@@ -4,6 +4,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from radarmap.rows import row_index, take_rows
+
 
 @dataclass(slots=True)
 class GaussianMixture:
@@ -34,14 +36,23 @@ class GaussianMixture:
     def __len__(self) -> int:
         return int(self.weights.shape[0])
 
-    def select(self, index: np.ndarray) -> "GaussianMixture":
-        """The components picked by a boolean mask or an index array."""
+    def select(self, index: slice | np.ndarray) -> "GaussianMixture":
+        """The components picked by a slice (views), a boolean mask or an index array."""
+        if isinstance(index, slice):  # the per-UE split of a batch: keep it lean
+            return GaussianMixture(
+                self.weights[index],
+                self.means[index],
+                self.covs[index],
+                self.types[index],
+                self.birth_ids[index],
+            )
+        rows = row_index(index, len(self))
         return GaussianMixture(
-            weights=self.weights[index],
-            means=self.means[index],
-            covs=self.covs[index],
-            types=self.types[index],
-            birth_ids=self.birth_ids[index],
+            take_rows(self.weights, rows),
+            take_rows(self.means, rows),
+            take_rows(self.covs, rows),
+            take_rows(self.types, rows),
+            take_rows(self.birth_ids, rows),
         )
 
     @staticmethod

@@ -35,20 +35,10 @@ from radarmap.filter.phd import (
 )
 from radarmap.filter.reducer import MixtureReducer
 from radarmap.landmark import LandmarkType
+from radarmap.rows import take_rows
 
 _WINDOW_SLACK = 1e-9  # relative widening of the pre-filter windows, far above rounding
 _ENTRIES = ((0, 0), (0, 1), (1, 0), (1, 1))
-
-
-def _take(m: GaussianMixture, index: np.ndarray) -> GaussianMixture:
-    """The rows ``index`` of a mixture (``np.take``: much faster than fancy indexing here)."""
-    return GaussianMixture(
-        np.take(m.weights, index),
-        np.take(m.means, index, axis=0),
-        np.take(m.covs, index, axis=0),
-        np.take(m.types, index),
-        np.take(m.birth_ids, index),
-    )
 
 
 def _stable_order(group: np.ndarray, value: np.ndarray) -> np.ndarray:
@@ -209,7 +199,8 @@ class VectorizedBatchStepper(FlatBatchStepper):
         predicted = self._predict(prior, comp_ue, prev, ue)
         detected, det_comp, gated = self._update(predicted, comp_ue, ue, z, det_ue)
         posterior, post_ue = self._reduce(predicted, comp_ue, detected, comp_ue[det_comp], n_ues)
-        births, birth_ue, n_born = self._births(states, ue, z[~gated], det_ue[~gated])
+        ungated = np.flatnonzero(~gated)
+        births, birth_ue, n_born = self._births(states, ue, take_rows(z, ungated), det_ue[ungated])
         return self._emit(states, ue, posterior, post_ue, births, birth_ue, n_born, gated, det_ue)
 
     def _predict(
@@ -217,12 +208,13 @@ class VectorizedBatchStepper(FlatBatchStepper):
     ) -> GaussianMixture:
         """v_k|k-1: w <- P_S w; reflectors through f and F with their own UE's motion."""
         means, covs = prior.means.copy(), prior.covs.copy()
-        refl = prior.types == LandmarkType.REFLECTOR
-        if np.any(refl):
+        refl = np.flatnonzero(prior.types == LandmarkType.REFLECTOR)
+        if len(refl):
             b = comp_ue[refl]
             means[refl], covs[refl] = self.reflector.predict(
-                prior.means[refl], prior.covs[refl], prev[b], ue[b]
-            )
+                take_rows(prior.means, refl), take_rows(prior.covs, refl),
+                take_rows(prev, b), take_rows(ue, b),
+            )  # fmt: skip
         return GaussianMixture(
             self.config.survival_probability * prior.weights,
             means,
@@ -323,12 +315,12 @@ class VectorizedBatchStepper(FlatBatchStepper):
         missed = GaussianMixture(
             missed_w, predicted.means, predicted.covs, predicted.types, predicted.birth_ids
         )
-        pruned = GaussianMixture.concatenate([_take(missed, keep_m), _take(detected, keep_d)])
+        pruned = GaussianMixture.concatenate([missed.select(keep_m), detected.select(keep_d)])
         ue_all = np.concatenate([np.take(comp_ue, keep_m), np.take(pair_ue, keep_d)])
         # within a UE the rows are its missed copies, then its pairs, as in the reference; the
         # stable sort by (UE, -w) breaks weight ties in that order
         order = _stable_order(ue_all, -pruned.weights)
-        s, s_ue = _take(pruned, order), ue_all[order]
+        s, s_ue = pruned.select(order), ue_all[order]
         n = len(s)
         head_of = _greedy_heads(*self._merge_pairs(s, s_ue), n)
         is_head = head_of == np.arange(n)
@@ -346,7 +338,7 @@ class VectorizedBatchStepper(FlatBatchStepper):
         rank = np.empty(len(heads), dtype=np.int64)
         rank[by_weight] = np.arange(len(heads)) - segment_offsets(per_ue)[head_ue[by_weight]]
         kept = np.flatnonzero(rank < c.max_components)
-        return _take(merged, kept), head_ue[kept]
+        return merged.select(kept), head_ue[kept]
 
     def _merge_pairs(self, s: GaussianMixture, s_ue: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Every (j, i), j < i in the weight-sorted rows, of one UE and one type, with
@@ -392,8 +384,8 @@ class VectorizedBatchStepper(FlatBatchStepper):
         ids = np.take(next_id, z_ue) + k
         births = GaussianMixture(
             weights=np.full(2 * n, self.birth.birth_weight),
-            means=np.concatenate([means, means])[order],
-            covs=np.concatenate([covs, covs])[order],
+            means=take_rows(np.concatenate([means, means]), order),
+            covs=take_rows(np.concatenate([covs, covs]), order),
             types=np.concatenate(
                 [
                     np.full(n, LandmarkType.SCATTERER, dtype=np.int8),
@@ -440,7 +432,7 @@ class VectorizedBatchStepper(FlatBatchStepper):
         )
         order = np.empty(len(rows), dtype=np.int64)
         order[rows] = np.arange(len(rows))
-        nxt = _take(GaussianMixture.concatenate([posterior, births]), order)
+        nxt = GaussianMixture.concatenate([posterior, births]).select(order)
         so = (po + bo).tolist()
         born = n_born.tolist()
         xy = list(ue)
