@@ -13,7 +13,6 @@ numbers of pairs and candidates learnt from earlier steps (:class:`StepCapacity`
 ran out of capacity writes nothing and is redone (see :meth:`DeviceMixtureBatch.step`).
 """
 
-import contextlib
 import math
 import threading
 import time
@@ -585,6 +584,7 @@ class FusedScratch:
     def __init__(self, device: str) -> None:
         self.device = device
         self._arrays: dict[str, wp.array] = {}
+        self._launches: dict[wp.Kernel, tuple[wp.Launch, list]] = {}
 
     def get(self, name: str, n: int, dtype: type, width: int = 0) -> wp.array:
         """At least n rows (of ``width`` columns when width > 0), contents undefined."""
@@ -594,6 +594,36 @@ class FusedScratch:
             a = wp.empty((rows, width) if width else rows, dtype=dtype, device=self.device)
             self._arrays[name] = a
         return a
+
+    def launch_tiled(self, kernel: wp.Kernel, dim: int, inputs: list, block_dim: int) -> None:
+        """``wp.launch_tiled(kernel, dim=[dim], ...)`` through a launch recorded per kernel
+        (``record_cmd``) whose parameters are re-packed only where an input is not the one
+        of the previous launch: most of the fused step's ~70 inputs are scratch buffers and
+        settings that stay the same objects from step to step, and packing them all cost
+        ~0.3 ms per launch on the CPU machine (bench/RESULTS.md)."""
+        cached = self._launches.get(kernel)
+        if cached is None or cached[0].block_dim != block_dim or len(cached[1]) != len(inputs):
+            cmd = wp.launch_tiled(
+                kernel, dim=[dim], inputs=inputs, block_dim=block_dim, device=self.device,
+                record_cmd=True,
+            )  # fmt: skip
+            self._launches[kernel] = (cmd, list(inputs))  # references: ids stay unique
+        else:
+            cmd, last = cached
+            for i, value in enumerate(inputs):
+                if not _same_input(value, last[i]):
+                    cmd.set_param_at_index(i, value)
+                    last[i] = value
+            cmd.set_dim([dim, block_dim])
+        cmd.launch()
+
+
+def _same_input(value: object, last: object) -> bool:
+    """Whether a kernel input needs no re-packing: the same object, or an equal Python
+    scalar of the same type."""
+    if value is last:
+        return True
+    return type(value) is type(last) and type(value) in (int, float, bool) and value == last
 
 
 _scratch = threading.local()
@@ -866,9 +896,12 @@ class DeviceMixtureBatch:
         ]  # fmt: skip
         if B > 0:
             is_cpu = wp.get_device(d).is_cpu
-            with _cpu_tile_launch if is_cpu else contextlib.nullcontext():
-                one_lane = self.block_dim == 1
-                kernel = F.fused_step_kernel_one_lane if one_lane else F.fused_step_kernel
+            one_lane = self.block_dim == 1
+            kernel = F.fused_step_kernel_one_lane if one_lane else F.fused_step_kernel
+            if is_cpu:  # the recorded launch is measured and tested on the CPU device only
+                with _cpu_tile_launch:
+                    scratch.launch_tiled(kernel, B, inputs, self.block_dim)
+            else:
                 wp.launch_tiled(kernel, dim=[B], inputs=inputs, block_dim=self.block_dim, device=d)
         new = Mixtures.allocate(n_out, _offsets(total))
         _launch(

@@ -615,3 +615,30 @@ def test_default_device_and_input_checks() -> None:
     assert not kb.DeviceMixtureBatch.from_states(states, device=DEVICE, fused=False).fused
     with pytest.raises(ValueError):
         kb.WarpBatchStepper(device=DEVICE).step([FilterState()], np.zeros((2, 2)), [])
+
+
+@wp.kernel
+def _scaled_kernel(
+    a: wp.array(dtype=wp.float64), scale: wp.float64, out: wp.array(dtype=wp.float64)
+):
+    i, _lane = wp.tid()
+    out[i] = a[i] * scale
+
+
+def test_a_recorded_launch_repacks_every_input_that_changed() -> None:
+    """FusedScratch.launch_tiled replays one recorded launch per kernel: a new array, a new
+    scalar, a scalar of another type and a new size each reach the kernel; an input that is
+    the same object is kept."""
+    scratch = kb.FusedScratch("cpu")
+    out = wp.zeros(4, dtype=wp.float64, device="cpu")
+    a = wp.array(np.arange(4.0), dtype=wp.float64, device="cpu")
+    b = wp.array(np.arange(4.0) + 10.0, dtype=wp.float64, device="cpu")
+    steps = [(a, 2.0, 4), (b, 2.0, 4), (b, 3.0, 4), (b, 3, 4), (a, 3.0, 2)]
+    for array, scale, n in steps:
+        out.zero_()
+        with kb._cpu_tile_launch:
+            scratch.launch_tiled(_scaled_kernel, n, [array, scale, out], 1)
+        want = np.zeros(4)
+        want[:n] = array.numpy()[:n] * scale
+        np.testing.assert_array_equal(out.numpy(), want)
+    assert len(scratch._launches) == 1  # one recorded launch, replayed
