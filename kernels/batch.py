@@ -602,7 +602,7 @@ class FusedScratch:
         settings that stay the same objects from step to step, and packing them all cost
         ~0.3 ms per launch on the CPU machine (bench/RESULTS.md)."""
         cached = self._launches.get(kernel)
-        if cached is None or cached[0].block_dim != block_dim or len(cached[1]) != len(inputs):
+        if cached is None or cached[0].block_dim != block_dim:
             cmd = wp.launch_tiled(
                 kernel, dim=[dim], inputs=inputs, block_dim=block_dim, device=self.device,
                 record_cmd=True,

@@ -627,8 +627,8 @@ def _scaled_kernel(
 
 def test_a_recorded_launch_repacks_every_input_that_changed() -> None:
     """FusedScratch.launch_tiled replays one recorded launch per kernel: a new array, a new
-    scalar, a scalar of another type and a new size each reach the kernel; an input that is
-    the same object is kept."""
+    scalar, a scalar of another type and a new size each reach the kernel, alongside inputs
+    that stay the same objects."""
     scratch = kb.FusedScratch("cpu")
     out = wp.zeros(4, dtype=wp.float64, device="cpu")
     a = wp.array(np.arange(4.0), dtype=wp.float64, device="cpu")
