@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from benchlib import use_source_tree
+from benchlib import HostCpuMeter, use_source_tree
 
 use_source_tree()
 from radarmap.filter import GaussianMixture, StepResult  # noqa: E402
@@ -413,6 +413,7 @@ def bench_zenoh(args) -> dict:
             assert queue.get(timeout=300)["ready"]
         for probe in probes:
             probe.start()
+        host = HostCpuMeter()
         parts = [queue.get(timeout=args.duration + 300) for _ in procs]
         load = {
             "published": sum(p["published"] for p in parts),
@@ -425,6 +426,7 @@ def bench_zenoh(args) -> dict:
         deadline = time.monotonic() + args.drain_timeout
         while time.monotonic() < deadline and sum(p.applied() for p in probes) < load["published"]:
             time.sleep(0.02)
+        host_cpu = host.percentages()
         reports = [probe.report() for probe in probes]
         for proc in procs:
             proc.join(30)
@@ -470,6 +472,7 @@ def bench_zenoh(args) -> dict:
         "record_worker_busy_percent": round(
             100 * max(r["record_busy_s"] / r["wall_s"] for r in reports), 1
         ),
+        **host_cpu,
     }
 
 
@@ -571,7 +574,9 @@ def bench_grpc(args) -> dict:
             ),
         )
         proc.start()
+        host = HostCpuMeter()
         load = queue.get(timeout=args.duration + 120)
+        host_cpu = host.percentages()
         proc.join(30)
         reports = [probe.report() for probe in probes]
     accepted = sum(r["accepted"] for r in reports)
@@ -588,6 +593,7 @@ def bench_grpc(args) -> dict:
         "stepper_calls": sum(r["stepper_calls"] for r in reports),
         "partition_cpu_percent": _partition_cpu_percent(reports),
         "service_threads_cpu_percent": reports[0]["threads_cpu_percent"],
+        **host_cpu,
     }
 
 

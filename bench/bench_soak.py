@@ -47,6 +47,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_service as bs  # the generator and helpers of bench_service.py
+from benchlib import HostCpuMeter
 
 from radarmap.service.config import ServiceConfig
 from radarmap.service.core import LatencyHistogram
@@ -372,6 +373,8 @@ def run_soak(args) -> dict:
         edges = LatencyHistogram().edges
         go.set()
         t0 = time.monotonic()
+        run_host = HostCpuMeter()
+        window_host: HostCpuMeter | None = None  # since the previous sample
         prev_counts = sum(p.call("sample")["counts"] for p in probes)
         prev_applied, prev_t = 0, 0.0
         zres = gres = None
@@ -384,7 +387,7 @@ def run_soak(args) -> dict:
             return {k: sum(x[k] for x in parts) for k in parts[0]}, parts
 
         def sample() -> None:
-            nonlocal prev_counts, prev_applied, prev_t
+            nonlocal prev_counts, prev_applied, prev_t, window_host
             t = time.monotonic() - t0
             state, parts = read()
             win = state["counts"] - prev_counts
@@ -403,9 +406,11 @@ def run_soak(args) -> dict:
                     "p50_ms": round(_quantile_ms(edges, win, 0.5), 1),
                     "p99_ms": round(_quantile_ms(edges, win, 0.99), 1),
                     "state_dir_mib": round(dir_mib(state_dir), 1),
+                    **(window_host.percentages() if window_host else {}),
                 }
             )
             prev_counts, prev_applied, prev_t = state["counts"], state["applied"], t
+            window_host = HostCpuMeter()
 
         sample()  # t = 0: before the first batch is applied
         next_sample = args.sample_s
@@ -429,6 +434,7 @@ def run_soak(args) -> dict:
                     break
         drained_at = time.monotonic() - t0
         sample()
+        host_cpu = run_host.percentages()
         for p in procs:
             p.join(30)
         finals = [p.call("final") for p in probes]
@@ -468,6 +474,7 @@ def run_soak(args) -> dict:
         **bs.latency_fields(summary),
         "service_cpu_s": round(sum(f["cpu_s"] for f in finals), 1),
         "service_cpu_us_per_batch_by_thread": cpu_per_batch_by_thread(finals, applied_total),
+        **host_cpu,
     }
     ok = True
     if n_zenoh:

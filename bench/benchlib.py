@@ -28,3 +28,40 @@ def use_source_tree() -> None:
             module = importlib.util.module_from_spec(spec)
             sys.modules[f"radarmap.{name}"] = module
             spec.loader.exec_module(module)
+
+
+class HostCpuMeter:
+    """The host's CPU time split over an interval, from Linux's ``/proc/stat``: the share
+    that the hypervisor gave to other guests (``steal``) and the share left idle.
+
+    A shared virtual machine's speed drifts with its neighbours' load; steal time is that
+    drift measured, so a benchmark that reports it says how much of the machine it had.
+    Elsewhere (no ``/proc/stat``) :meth:`percentages` returns an empty dict.
+    """
+
+    def __init__(self) -> None:
+        self._start = self._read()
+
+    @staticmethod
+    def _read() -> list[int] | None:
+        try:
+            with open("/proc/stat") as fh:
+                fields = fh.readline().split()
+        except OSError:
+            return None
+        # user nice system idle iowait irq softirq steal (guest time is inside user)
+        return [int(v) for v in fields[1:9]] if fields and fields[0] == "cpu" else None
+
+    def percentages(self) -> dict[str, float]:
+        """``host_steal_percent`` and ``host_idle_percent`` of all CPU time since creation."""
+        end = self._read()
+        if self._start is None or end is None:
+            return {}
+        delta = [b - a for a, b in zip(self._start, end, strict=True)]
+        total = sum(delta)
+        if total <= 0:
+            return {}
+        return {
+            "host_steal_percent": round(100 * delta[7] / total, 1),
+            "host_idle_percent": round(100 * delta[3] / total, 1),
+        }
