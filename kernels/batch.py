@@ -898,7 +898,9 @@ class DeviceMixtureBatch:
             is_cpu = wp.get_device(d).is_cpu
             one_lane = self.block_dim == 1
             kernel = F.fused_step_kernel_one_lane if one_lane else F.fused_step_kernel
-            if is_cpu:  # the recorded launch is measured and tested on the CPU device only
+            # the recorded launch saves ~0.2 ms of packing per CPU step; on an H200 it made no
+            # measurable difference (bench/RESULTS.md, session 16), so CUDA keeps the plain one
+            if is_cpu:
                 with _cpu_tile_launch:
                     scratch.launch_tiled(kernel, B, inputs, self.block_dim)
             else:
