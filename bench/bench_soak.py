@@ -17,7 +17,9 @@ either acknowledged later or counted as not sent. Everything targets 127.0.0.1 a
 ``duration * rate`` batches per UE (gRPC UEs also at a deadline).
 
 Every ``--sample-s`` seconds the service processes' RSS (/proc/self/status VmRSS, summed), counters,
-its queue length, the state directory's size and the latency histogram are sampled. Reported:
+its queue length, the state directory's size, the latency histogram and the host's steal and
+idle shares since the previous sample (``benchlib.HostCpuMeter``) are sampled. Reported, with
+the host's shares over the whole run:
 ingestion rate, the service's CPU per applied batch by thread name
 (``service_cpu_us_per_batch_by_thread``: each thread's CPU since its process started, start-up
 included), publish-to-map latency p50/p90/p99/max (the service's histogram: UE batch

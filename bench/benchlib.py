@@ -34,8 +34,9 @@ class HostCpuMeter:
     """The host's CPU time split over an interval, from Linux's ``/proc/stat``: the share
     that the hypervisor gave to other guests (``steal``) and the share left idle.
 
-    A shared virtual machine's speed drifts with its neighbours' load; steal time is that
-    drift measured, so a benchmark that reports it says how much of the machine it had.
+    A shared virtual machine's speed drifts with its neighbours' load. Steal time is the part
+    of that drift the guest can see (a busy sibling hyper-thread, for one, does not show as
+    steal), so a benchmark that reports it says at least how much of the machine it lacked.
     Elsewhere (no ``/proc/stat``) :meth:`percentages` returns an empty dict.
     """
 
