@@ -13,6 +13,7 @@ numbers of pairs and candidates learnt from earlier steps (:class:`StepCapacity`
 ran out of capacity writes nothing and is redone (see :meth:`DeviceMixtureBatch.step`).
 """
 
+import functools
 import math
 import threading
 import time
@@ -575,6 +576,10 @@ def _headroom(n: int) -> int:
     return n + n // 4 + 64
 
 
+PADDED_OUTPUT = (("ow", wp.float64), ("om", wp.vec2d), ("oP", wp.mat22d), ("otype", wp.int32),
+                 ("obid", wp.int64))  # fmt: skip
+
+
 class FusedScratch:
     """The fused step's scratch buffers by name, grown (plus a quarter) to the largest step
     seen and reused, so that a step allocates only what it returns. One per thread and
@@ -584,6 +589,7 @@ class FusedScratch:
     def __init__(self, device: str) -> None:
         self.device = device
         self._arrays: dict[str, wp.array] = {}
+        self._views: dict[str, tuple[wp.array, np.ndarray]] = {}
         self._launches: dict[wp.Kernel, tuple[wp.Launch, list]] = {}
 
     def get(self, name: str, n: int, dtype: type, width: int = 0) -> wp.array:
@@ -594,6 +600,19 @@ class FusedScratch:
             a = wp.empty((rows, width) if width else rows, dtype=dtype, device=self.device)
             self._arrays[name] = a
         return a
+
+    def host(self, name: str, n: int, dtype: type) -> tuple[wp.array, np.ndarray]:
+        """:meth:`get` and a numpy view of all its rows (the CPU device only: its arrays are
+        host memory), the view made once per array (``numpy()`` costs ~4 us)."""
+        a = self.get(name, n, dtype)
+        view = self._views.get(name)
+        if view is None or view[0] is not a:
+            view = self._views[name] = (a, a.numpy())
+        return view
+
+    def padded_output(self, n: int) -> list[wp.array]:
+        """The fused step's padded output rows (weights, means, covs, types, birth ids)."""
+        return [self.get(name, n, dtype) for name, dtype in PADDED_OUTPUT]
 
     def launch_tiled(self, kernel: wp.Kernel, dim: int, inputs: list, block_dim: int) -> None:
         """``wp.launch_tiled(kernel, dim=[dim], ...)`` through a launch recorded per kernel
@@ -644,6 +663,69 @@ def fused_scratch(device: "str | wp.Device") -> FusedScratch:
     if alias not in by_device:
         by_device[alias] = FusedScratch(alias)
     return by_device[alias]
+
+
+@functools.cache
+def _noise(cov: tuple[float, ...]) -> wp.mat22d:
+    """The measurement noise as a kernel input: one object per value, so that a recorded
+    launch finds it unchanged from step to step."""
+    return wp.mat22d(*cov)
+
+
+def launch_fused_step(
+    scratch: FusedScratch,
+    c: PhdConfig,
+    block_dim: int,
+    B: int,
+    n_comp: int,
+    n_det: int,
+    cand_slot: int,
+    reads: list[wp.array],
+    writes: list[wp.array],
+) -> None:
+    """One launch of the fused step kernel over B UEs (``n_comp`` components, ``n_det``
+    detections in all): ``reads`` are its inputs from ``comp_off`` to ``next_birth_id`` and
+    ``writes`` its outputs from ``status`` to ``next_birth_out``, in its signature's order;
+    the settings come from ``c`` and the rest from ``scratch``."""
+    n_cand = B * cand_slot
+
+    def per(n: int, *named: tuple[str, type]) -> list[wp.array]:
+        return [scratch.get(name, n, dtype) for name, dtype in named]
+
+    inputs = [
+        *reads,
+        _noise(tuple(c.measurement_cov.ravel().tolist())), c.survival_probability,
+        int(c.reflector_jacobian == "exact"), c.gate_threshold, c.detection_probability,
+        c.clutter_intensity, c.prune_threshold, c.merge_threshold, int(c.max_components),
+        c.birth_weight, cand_slot,
+        *per(n_comp, ("w_pred", wp.float64), ("h_pred", wp.vec2d), ("S_inv", wp.mat22d),
+             ("log_norm", wp.float64)),
+        *per(n_comp if block_dim == 1 else 1, ("pred_mean", wp.vec2d), ("pred_cov", wp.mat22d),
+             ("gain", wp.mat22d), ("post_cov", wp.mat22d)),
+        *per(n_det if block_dim == 1 else 1, ("range_sorted", wp.float64),
+             ("range_order", wp.int32)),
+        scratch.get("gate_bits", n_comp, wp.uint64, F.GATE_WORDS),
+        scratch.get("gate_count", n_comp, wp.int32),
+        scratch.get("denom", n_det, wp.float64),
+        *per(n_cand, ("cw", wp.float64), ("cm", wp.vec2d), ("cP", wp.mat22d),
+             ("cP_inv", wp.mat22d), ("ctype", wp.int32), ("cbid", wp.int64)),
+        *per(n_cand, ("sw", wp.float64), ("sm", wp.vec2d), ("sP", wp.mat22d), ("keep", wp.int32)),
+        scratch.get("sorted", n_cand, wp.int32),
+        scratch.get("members", n_cand, wp.uint64, K.MERGE_WORDS),
+        scratch.get("heads", n_cand, wp.int32),
+        scratch.get("n_heads", B, wp.int32),
+        *writes,
+    ]  # fmt: skip
+    if B == 0:
+        return
+    kernel = F.fused_step_kernel_one_lane if block_dim == 1 else F.fused_step_kernel
+    if wp.get_device(scratch.device).is_cpu:
+        # the recorded launch saves ~0.2 ms of packing per CPU step; on an H200 it made no
+        # measurable difference (bench/RESULTS.md, session 16), so CUDA keeps the plain one
+        with _cpu_tile_launch:
+            scratch.launch_tiled(kernel, B, inputs, block_dim)
+    else:
+        wp.launch_tiled(kernel, dim=[B], inputs=inputs, block_dim=block_dim, device=scratch.device)
 
 
 class DeviceMixtureBatch:
@@ -848,63 +930,21 @@ class DeviceMixtureBatch:
     ) -> tuple[Mixtures, DeviceStepOutput]:
         """One try of :meth:`_fused_step`; the state is only changed when status[0] stays 0."""
         d, c, B, mix = self.device, self.config, self.num_ues, self.mixtures
-        n_comp, n_det, n_cand = mix.weights.shape[0], z.shape[0], B * cand_slot
+        n_comp, n_det = mix.weights.shape[0], z.shape[0]
         J_max = int(c.max_components)
         n_out = B * J_max + 2 * n_det
         scratch = fused_scratch(d)
-
-        def per(n: int, *named: tuple[str, type]) -> list[wp.array]:
-            return [scratch.get(name, n, dtype) for name, dtype in named]
-
         slot = scratch.get("slot", B + 1, wp.int32)
         _launch(K.slot_kernel, B + 1, [det_off, J_max, slot], d)
-        padded = Mixtures(
-            *per(n_out, ("ow", wp.float64), ("om", wp.vec2d), ("oP", wp.mat22d),
-                 ("otype", wp.int32), ("obid", wp.int64)),
-            slot,
-        )  # fmt: skip
+        padded = Mixtures(*scratch.padded_output(n_out), slot)
         post_count, birth_count, total = (_empty(B, wp.int32, d) for _ in range(3))
         gated = _empty(n_det, wp.int32, d)
         next_ids = scratch.get("next_ids", B, wp.int64)
-        noise = wp.mat22d(*c.measurement_cov.ravel().tolist())
-        inputs = [
-            mix.offsets, mix.weights, mix.means, mix.covs, mix.types, mix.birth_ids,
-            self.ue_prev, self.has_prev, ue, det_off, z, self.next_birth_id,
-            noise, c.survival_probability, int(c.reflector_jacobian == "exact"),
-            c.gate_threshold, c.detection_probability, c.clutter_intensity,
-            c.prune_threshold, c.merge_threshold, J_max, c.birth_weight, cand_slot,
-            *per(n_comp, ("w_pred", wp.float64), ("h_pred", wp.vec2d), ("S_inv", wp.mat22d),
-                 ("log_norm", wp.float64)),
-            *per(n_comp if self.block_dim == 1 else 1, ("pred_mean", wp.vec2d),
-                 ("pred_cov", wp.mat22d), ("gain", wp.mat22d), ("post_cov", wp.mat22d)),
-            *per(n_det if self.block_dim == 1 else 1, ("range_sorted", wp.float64),
-                 ("range_order", wp.int32)),
-            scratch.get("gate_bits", n_comp, wp.uint64, F.GATE_WORDS),
-            scratch.get("gate_count", n_comp, wp.int32),
-            scratch.get("denom", n_det, wp.float64),
-            *per(n_cand, ("cw", wp.float64), ("cm", wp.vec2d), ("cP", wp.mat22d),
-                 ("cP_inv", wp.mat22d), ("ctype", wp.int32), ("cbid", wp.int64)),
-            *per(n_cand, ("sw", wp.float64), ("sm", wp.vec2d), ("sP", wp.mat22d),
-                 ("keep", wp.int32)),
-            scratch.get("sorted", n_cand, wp.int32),
-            scratch.get("members", n_cand, wp.uint64, K.MERGE_WORDS),
-            scratch.get("heads", n_cand, wp.int32),
-            scratch.get("n_heads", B, wp.int32),
-            status, gated,
-            padded.weights, padded.means, padded.covs, padded.types, padded.birth_ids,
-            post_count, birth_count, total, next_ids,
-        ]  # fmt: skip
-        if B > 0:
-            is_cpu = wp.get_device(d).is_cpu
-            one_lane = self.block_dim == 1
-            kernel = F.fused_step_kernel_one_lane if one_lane else F.fused_step_kernel
-            # the recorded launch saves ~0.2 ms of packing per CPU step; on an H200 it made no
-            # measurable difference (bench/RESULTS.md, session 16), so CUDA keeps the plain one
-            if is_cpu:
-                with _cpu_tile_launch:
-                    scratch.launch_tiled(kernel, B, inputs, self.block_dim)
-            else:
-                wp.launch_tiled(kernel, dim=[B], inputs=inputs, block_dim=self.block_dim, device=d)
+        reads = [mix.offsets, mix.weights, mix.means, mix.covs, mix.types, mix.birth_ids,
+                 self.ue_prev, self.has_prev, ue, det_off, z, self.next_birth_id]  # fmt: skip
+        writes = [status, gated, padded.weights, padded.means, padded.covs, padded.types,
+                  padded.birth_ids, post_count, birth_count, total, next_ids]  # fmt: skip
+        launch_fused_step(scratch, c, self.block_dim, B, n_comp, n_det, cand_slot, reads, writes)
         new = Mixtures.allocate(n_out, _offsets(total))
         _launch(
             K.compact_kernel,
@@ -982,6 +1022,12 @@ class DeviceMixtureBatch:
 class WarpBatchStepper(FlatBatchStepper):
     """One EK-PHD step for any number of UEs on a Warp device, with the contract of
     :meth:`radarmap.filter.phd.NumpyBatchStepper.step` (states advanced in place).
+
+    On the CPU device the fused step reads and writes this thread's scratch arrays in place
+    (:meth:`_host_fused_step`): host memory is the device's, so the states are copied into
+    the same input arrays every step and the outputs gathered out of them with numpy, and
+    the recorded launch replays with nothing to re-pack. Elsewhere (and for a batch beyond
+    the fused limits) the states go through a :class:`DeviceMixtureBatch`.
     """
 
     def __init__(
@@ -998,6 +1044,7 @@ class WarpBatchStepper(FlatBatchStepper):
         self.fused = fused
         self.block_dim = block_dim
         self.capacity = StepCapacity()  # learnt over calls
+        self._on_host = fused and wp.get_device(self.device).is_cpu
         init_warp()
 
     def step_batch(
@@ -1011,6 +1058,44 @@ class WarpBatchStepper(FlatBatchStepper):
         ue_xy, dets = batch_inputs(states, ue_xy, detections)
         n_det = np.fromiter((len(z) for z in dets), np.int64, len(dets))
         det_off = segment_offsets(n_det)
+        stepped = self._host_fused_step(states, ue_xy, dets, det_off) if self._on_host else None
+        if stepped is None:
+            stepped = self._device_step(states, ue_xy, dets, det_off)
+        flat, off, n_post, gated = stepped
+        # UE b's rows off[b]:off[b + 1] of the new state: its posterior, then its births
+        n_rows = np.diff(off)
+        n_birth_rows = n_rows - n_post  # two per birth: a reflector and a scatterer
+        owner = np.repeat(np.arange(len(states)), n_rows)
+        is_posterior = np.arange(len(flat)) - off[owner] < n_post[owner]
+        result = BatchStepResult(
+            np.fromiter((s.steps for s in states), np.int64, len(states)),
+            ue_xy,
+            flat.select(is_posterior),
+            segment_offsets(n_post),
+            flat.select(~is_posterior),
+            segment_offsets(n_birth_rows),
+            gated,
+            det_off,
+        )
+        # Python ints for the per-UE slicing (cheaper than numpy scalars)
+        bounds, born = off.tolist(), (n_birth_rows // 2).tolist()
+        xy = list(ue_xy)  # rows of batch_inputs' own copy, shared by the states and the result
+        for b, state in enumerate(states):
+            state.mixture = flat.select(slice(bounds[b], bounds[b + 1]))
+            state.ue_xy = xy[b]
+            state.next_birth_id += born[b]
+            state.steps += 1
+        return result
+
+    def _device_step(
+        self,
+        states: Sequence[FilterState],
+        ue_xy: np.ndarray,
+        dets: list[np.ndarray],
+        det_off: np.ndarray,
+    ) -> tuple[GaussianMixture, np.ndarray, np.ndarray, np.ndarray]:
+        """The step through a :class:`DeviceMixtureBatch`: the new flat mixture, its offsets,
+        the posterior components per UE and the gated flag per detection (host arrays)."""
         flat_dets = np.concatenate(dets) if dets else np.zeros((0, 2))
         batch = DeviceMixtureBatch.from_states(
             states,
@@ -1023,28 +1108,87 @@ class WarpBatchStepper(FlatBatchStepper):
         )
         out = batch.step(ue_xy, det_off.astype(np.int32), flat_dets)
         flat, off = batch.mixtures.to_host()
-        # UE b's rows off[b]:off[b + 1] of the new state: its posterior, then its births
-        n_rows = np.diff(off)
         n_post = out.posterior_count.numpy().astype(np.int64)
-        n_birth_rows = n_rows - n_post  # two per birth: a reflector and a scatterer
-        owner = np.repeat(np.arange(len(states)), n_rows)
-        is_posterior = np.arange(len(flat)) - off[owner] < n_post[owner]
-        result = BatchStepResult(
-            np.fromiter((s.steps for s in states), np.int64, len(states)),
-            ue_xy,
-            flat.select(is_posterior),
-            segment_offsets(n_post),
-            flat.select(~is_posterior),
-            segment_offsets(n_birth_rows),
-            out.gated.numpy().astype(bool),
-            det_off,
-        )
-        # Python ints for the per-UE slicing (cheaper than numpy scalars)
-        bounds, born = off.tolist(), (n_birth_rows // 2).tolist()
-        xy = list(ue_xy)  # rows of batch_inputs' own copy, shared by the states and the result
+        return flat, off, n_post, out.gated.numpy().astype(bool)
+
+    def _host_fused_step(
+        self,
+        states: Sequence[FilterState],
+        ue_xy: np.ndarray,
+        dets: list[np.ndarray],
+        det_off: np.ndarray,
+    ) -> tuple[GaussianMixture, np.ndarray, np.ndarray, np.ndarray] | None:
+        """:meth:`_device_step` by the fused kernel on the CPU device, its inputs copied into
+        and its outputs gathered out of this thread's scratch (the padded output compacted by
+        numpy: UE b's rows start at b J_max + 2 det_off[b], as ``phd_kernels.compact_kernel``
+        reads them); None, with the states untouched, when a UE is beyond the fused limits."""
+        B, c = len(states), self.config
+        if B == 0:
+            return None
+        scratch = fused_scratch(self.device)
+        mixtures = [s.mixture for s in states]
+        counts = np.fromiter((len(m) for m in mixtures), np.int64, B)
+        n_comp, n_det = int(counts.sum()), int(det_off[-1])
+
+        def filled(name: str, n: int, dtype: type, parts: list[np.ndarray]) -> wp.array:
+            a, view = scratch.host(name, n, dtype)
+            if n:
+                np.concatenate(parts, out=view[:n])
+            return a
+
+        comp_off, off_view = scratch.host("in_comp_off", B + 1, wp.int32)
+        off_view[0] = 0
+        np.cumsum(counts, out=off_view[1 : B + 1])
+        ue_prev, prev_view = scratch.host("in_ue_prev", B, wp.vec2d)
+        has_prev, has_view = scratch.host("in_has_prev", B, wp.int32)
+        next_birth, next_view = scratch.host("in_next_birth_id", B, wp.int64)
+        ue, ue_view = scratch.host("in_ue", B, wp.vec2d)
+        det_in, det_view = scratch.host("in_det_off", B + 1, wp.int32)
         for b, state in enumerate(states):
-            state.mixture = flat.select(slice(bounds[b], bounds[b + 1]))
-            state.ue_xy = xy[b]
-            state.next_birth_id += born[b]
-            state.steps += 1
-        return result
+            if state.ue_xy is None:
+                has_view[b] = 0
+            else:
+                has_view[b] = 1
+                prev_view[b] = state.ue_xy
+        next_view[:B] = [s.next_birth_id for s in states]
+        ue_view[:B] = ue_xy
+        det_view[: B + 1] = det_off
+        reads = [
+            comp_off,
+            filled("in_w", n_comp, wp.float64, [m.weights for m in mixtures]),
+            filled("in_m", n_comp, wp.vec2d, [m.means for m in mixtures]),
+            filled("in_P", n_comp, wp.mat22d, [m.covs for m in mixtures]),
+            filled("in_type", n_comp, wp.int32, [m.types for m in mixtures]),
+            filled("in_bid", n_comp, wp.int64, [m.birth_ids for m in mixtures]),
+            ue_prev, has_prev, ue, det_in,
+            filled("in_z", n_det, wp.vec2d, dets),
+            next_birth,
+        ]  # fmt: skip
+        J_max = int(c.max_components)
+        n_out = B * J_max + 2 * n_det
+        padded = [scratch.host(name, n_out, dtype) for name, dtype in PADDED_OUTPUT]
+        status, status_view = scratch.host("status", 2, wp.int32)
+        counts_out = [scratch.host(name, B, wp.int32) for name in ("post", "born", "total")]
+        gated, gated_view = scratch.host("gated", n_det, wp.int32)
+        writes = [status, gated, *(a for a, _ in padded), *(a for a, _ in counts_out),
+                  scratch.get("next_ids", B, wp.int64)]  # fmt: skip
+        block_dim = self.block_dim or 1
+        cand_slot = self.capacity.fused_slot or 128
+        while True:
+            status_view[:2] = 0
+            launch_fused_step(scratch, c, block_dim, B, n_comp, n_det, cand_slot, reads, writes)
+            overflow, largest = (int(v) for v in status_view[:2])
+            if overflow == 0:
+                break
+            if largest <= cand_slot or largest > F.CAND_SLOT:
+                return None
+            self.capacity.learn_fused(largest)
+            cand_slot = self.capacity.fused_slot
+        self.capacity.learn_fused(largest)
+        n_post, total = (view[:B].astype(np.int64) for _, view in (counts_out[0], counts_out[2]))
+        off = segment_offsets(total)
+        first = np.arange(B, dtype=np.int64) * J_max + 2 * det_off[:B]
+        rows = np.repeat(first - off[:-1], total) + np.arange(off[-1])
+        w, m, P, types, bids = (view.take(rows, axis=0) for _, view in padded)
+        flat = GaussianMixture(w, m, P, types.astype(np.int8), bids)
+        return flat, off, n_post, gated_view[:n_det].astype(bool)
