@@ -29,7 +29,8 @@ from typing import Any
 from google.protobuf.message import DecodeError
 
 from radarmap.service.config import ServiceConfig
-from radarmap.service.core import Device, MappingCore, MapSnapshot, ServiceError, snapshot_proto
+from radarmap.service.core import Device, MappingCore, MapSnapshot, ServiceError
+from radarmap.service.map_wire import snapshot_bytes
 from radarmap.service.validation import ValidationError, parse_and_validate_many
 from radarmap_client.batches import map_key
 from radarmap_client.v1 import types_pb2
@@ -344,7 +345,7 @@ class ZenohBridge:
         # from ~8 % to ~85 % of a core at 10 000 detection samples/s)
         self.session.put(
             map_key(device.device_id),
-            snapshot_proto(device.device_id, snap).SerializeToString(),
+            snapshot_bytes(device.device_id, snap),
             congestion_control=self._map_congestion,
         )
         return True
@@ -371,10 +372,11 @@ class ZenohBridge:
                     return
                 devices = [device]
             for device in devices:
-                query.reply(
-                    map_key(device.device_id),
-                    device.map_proto(view).SerializeToString(),
-                )
+                if view == types_pb2.MAP_VIEW_ONLINE:
+                    payload = snapshot_bytes(device.device_id, device.snapshot)
+                else:
+                    payload = device.map_proto(view).SerializeToString()
+                query.reply(map_key(device.device_id), payload)
         except Exception:
             log.exception("zenoh query failed")
         finally:
