@@ -37,8 +37,9 @@ records are never appended to a segment written by an earlier process.
 
 **Snapshots.** :func:`capture_device` copies a device's whole state (filter mixture, UE
 position, birth counter, steps, last applied seq, config, landmark history, OnlineMap counters
-and the published map); :meth:`StateStore.write_snapshot` writes it as an ``.npz`` (no pickle)
-behind an 8-byte magic and a CRC32, atomically: temp file, fsync, rename, fsync of the
+and the published map); :meth:`StateStore.write_snapshot` writes its arrays (no pickle; see
+:func:`_pack_arrays`, ``.npz`` files of earlier versions are still read) behind an 8-byte
+magic and a CRC32, atomically: temp file, fsync, rename, fsync of the
 directory. Leftover ``*.tmp`` files (a crash mid-snapshot) are removed at recovery.
 
 **History chunks.** The landmark history (up to ``history_steps`` rows per device, the bulk of
@@ -80,6 +81,7 @@ import dataclasses
 import io
 import json
 import logging
+import math
 import os
 import re
 import struct
@@ -106,6 +108,7 @@ FSYNC_POLICIES = ("always", "interval", "never")
 SEGMENT_MAGIC = b"RMWAL1\n\x00"
 SNAPSHOT_MAGIC = b"RMSNAP1\x00"
 HISTORY_MAGIC = b"RMHIST1\x00"
+ARRAYS_MAGIC = b"RMARR1\x00\x00"
 MAX_HISTORY_CHUNKS = 8
 """A device needing more history chunks than this gets its whole history as one chunk."""
 MAX_RECORD = 64 * 1024 * 1024
@@ -274,10 +277,50 @@ def _history_from_arrays(a: dict[str, np.ndarray]) -> list[LandmarkRow]:
     return history
 
 
+def _pack_arrays(arrays: dict[str, np.ndarray]) -> bytes:
+    """Named arrays as ``ARRAYS_MAGIC``, the length of a JSON header, the header (name, dtype,
+    shape per array) and the arrays' bytes back to back: what ``np.savez`` kept, at a tenth of
+    its cost (its zip archive cost ~1 ms per file here, most of a snapshot; bench/RESULTS.md)."""
+    header, data = [], []
+    for name, value in arrays.items():
+        a = np.ascontiguousarray(value)
+        if a.dtype.hasobject:
+            raise ValueError(f"{name}: object arrays are not stored")
+        header.append([name, a.dtype.str, list(a.shape)])
+        data.append(a.reshape(-1).view(np.uint8))
+    head = json.dumps(header).encode()
+    return b"".join([ARRAYS_MAGIC, _LENGTH.pack(len(head)), head, *data])
+
+
+def _unpack_arrays(body: bytes, what: str) -> dict[str, np.ndarray]:
+    """The arrays of :func:`_pack_arrays` (writable copies), or of an ``.npz`` archive (the
+    format before it, still read); ValueError when the body is neither."""
+    if body.startswith(b"PK"):
+        with np.load(io.BytesIO(body), allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    start = len(ARRAYS_MAGIC) + _LENGTH.size
+    if not body.startswith(ARRAYS_MAGIC) or len(body) < start:
+        raise ValueError(f"{what}: not an array container")
+    (n,) = _LENGTH.unpack_from(body, len(ARRAYS_MAGIC))
+    try:
+        header = json.loads(body[start : start + n])
+        buf, offset, out = bytearray(body), start + n, {}
+        for name, dtype_str, shape in header:
+            dtype = np.dtype(dtype_str)
+            count = math.prod(shape)
+            if dtype.hasobject or count < 0 or offset + count * dtype.itemsize > len(buf):
+                raise ValueError(f"array {name!r} does not fit")
+            out[name] = np.frombuffer(buf, dtype, count, offset).reshape(shape)
+            offset += count * dtype.itemsize
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what}: bad array container ({exc})") from None
+    if offset != len(buf):
+        raise ValueError(f"{what}: {len(buf) - offset} bytes after the last array")
+    return out
+
+
 def _framed(magic: bytes, arrays: dict[str, np.ndarray]) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, allow_pickle=False, **arrays)
-    body = buf.getvalue()
+    body = _pack_arrays(arrays)
     return _SNAP_HEAD.pack(magic, zlib.crc32(body)) + body
 
 
@@ -290,8 +333,7 @@ def _unframed(magic: bytes, data: bytes, what: str) -> dict[str, np.ndarray]:
         raise ValueError(f"{what}: bad magic")
     if zlib.crc32(body) != crc:
         raise ValueError(f"{what}: CRC mismatch")
-    with np.load(io.BytesIO(body), allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    return _unpack_arrays(body, what)
 
 
 def encode_history(history: list[LandmarkRow]) -> bytes:

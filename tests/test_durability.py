@@ -4,9 +4,11 @@ and corrupt logs, snapshot + replay against an uninterrupted run, errors and fsy
 from __future__ import annotations
 
 import asyncio
+import io
 import os
 import shutil
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -280,6 +282,48 @@ def test_snapshot_codec_round_trip_and_checks(scans):
             decode_snapshot(bad)
     with pytest.raises(ValueError, match="device_id"):
         restore_device(Device("y", snap.config, 10, auto=True), snap)
+
+
+def framed_body(body: bytes, magic: bytes = durability.SNAPSHOT_MAGIC) -> bytes:
+    """A snapshot file's bytes around ``body``, its CRC right (so only the body is at fault)."""
+    return durability._SNAP_HEAD.pack(magic, zlib.crc32(body)) + body
+
+
+def test_snapshots_of_the_npz_format_still_restore(scans):
+    """A snapshot written as an .npz archive (before the array container) decodes to the
+    same device as the container's."""
+    device = Device("x", CONFIG, 10, auto=False)
+    stepper = NumpyBatchStepper(CONFIG)
+    for k, s in enumerate(scans[:8]):
+        step(device, stepper, make_batch("x", k + 1, s.ue_xy, s.detections, 1))
+    data = encode_snapshot(capture_device(device))
+    arrays = durability._unpack_arrays(data[durability._SNAP_HEAD.size :], "snapshot")
+    npz = io.BytesIO()
+    np.savez(npz, allow_pickle=False, **arrays)
+    old, new = Device("x", CONFIG, 10, auto=False), Device("x", CONFIG, 10, auto=False)
+    restore_device(old, decode_snapshot(framed_body(npz.getvalue())))
+    restore_device(new, decode_snapshot(data))
+    assert_same_device(old, new)
+    assert_same_device(device, new)
+
+
+def test_array_container_refuses_what_it_cannot_hold():
+    arrays = {"a": np.arange(6.0).reshape(2, 3), "b": np.array([1, -2], dtype=np.int64)}
+    body = durability._pack_arrays(arrays)
+    got = durability._unpack_arrays(body, "t")
+    assert got["a"].tolist() == arrays["a"].tolist() and got["b"].dtype == np.int64
+    got["a"][0, 0] = 7.0  # writable, as np.load's arrays
+    head_at = len(durability.ARRAYS_MAGIC) + durability._LENGTH.size
+    for bad in (
+        body[:-1],  # the last array cut short
+        body + b"\x00",  # bytes after the last array
+        body[:head_at] + b"{" + body[head_at + 1 :],  # a header that is not JSON
+        b"RMXXX" + body[5:],  # not a container at all
+    ):
+        with pytest.raises(ValueError, match="t: "):
+            durability._unpack_arrays(bad, "t")
+    with pytest.raises(ValueError, match="object"):
+        durability._pack_arrays({"o": np.array([None])})
 
 
 def chunk_files(path) -> list[str]:
