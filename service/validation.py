@@ -105,33 +105,41 @@ def _check_detections(z: np.ndarray, path: str) -> None:
     raise ValidationError(f"{path}.detections[{i}].range_m", "must be > 0")
 
 
-def _header_checks(batch: types_pb2.DetectionBatch, path: str) -> tuple[np.ndarray, int]:
-    check_device_id(batch.device_id, f"{path}.device_id")
+def _header_checks(batch: types_pb2.DetectionBatch, path: str) -> tuple[str, np.ndarray, int]:
+    """The device id, UE position and timestamp (ns, 0 when unset) of a batch, checked. The
+    field paths of the errors are only formatted for an error (per batch they cost more than
+    the checks)."""
+    device_id = batch.device_id
+    if not DEVICE_ID_RE.fullmatch(device_id):
+        check_device_id(device_id, f"{path}.device_id")
     if not batch.HasField("ue_pose") or not batch.ue_pose.HasField("position"):
         raise ValidationError(f"{path}.ue_pose.position", "required")
     pos = batch.ue_pose.position
-    x = _finite(pos.x_m, f"{path}.ue_pose.position.x_m")
-    y = _finite(pos.y_m, f"{path}.ue_pose.position.y_m")
+    x, y = pos.x_m, pos.y_m
+    if not (math.isfinite(x) and math.isfinite(y)):
+        _finite(x, f"{path}.ue_pose.position.x_m")
+        _finite(y, f"{path}.ue_pose.position.y_m")
     timestamp_ns = 0
     if batch.HasField("timestamp"):
         ts = batch.timestamp
-        if not 0 <= ts.nanos < 1_000_000_000:
+        nanos = ts.nanos
+        if not 0 <= nanos < 1_000_000_000:
             raise ValidationError(f"{path}.timestamp.nanos", "must be in [0, 1e9)")
-        timestamp_ns = ts.seconds * 1_000_000_000 + ts.nanos
-    return np.array([x, y]), timestamp_ns
+        timestamp_ns = ts.seconds * 1_000_000_000 + nanos
+    return device_id, np.array((x, y)), timestamp_ns
 
 
 def validate_batch(
     batch: types_pb2.DetectionBatch, path: str = "batch", max_detections: int = 1024
 ) -> ValidBatch:
     """Check every field of a DetectionBatch; the batch as numpy data."""
-    ue_xy, timestamp_ns = _header_checks(batch, path)
+    device_id, ue_xy, timestamp_ns = _header_checks(batch, path)
     dets = batch.detections
     n = len(dets)
     if n > max_detections:
         raise ValidationError(f"{path}.detections", f"at most {max_detections} detections, got {n}")
     z = _detections_array(dets, path)
-    return ValidBatch(batch.device_id, int(batch.seq), ue_xy, z, timestamp_ns)
+    return ValidBatch(device_id, int(batch.seq), ue_xy, z, timestamp_ns)
 
 
 # The wire form of one Detection{range_m, azimuth_rad} (both set, no covariance) inside a
@@ -208,14 +216,14 @@ def _batch_from_head(
         return None
     if len(head.detections):
         return None
-    ue_xy, timestamp_ns = _header_checks(head, path)
+    device_id, ue_xy, timestamp_ns = _header_checks(head, path)
     if len(z) > max_detections:
         raise ValidationError(
             f"{path}.detections", f"at most {max_detections} detections, got {len(z)}"
         )
     if not checked:
         _check_detections(z, path)  # raises, naming the first bad record
-    return ValidBatch(head.device_id, int(head.seq), ue_xy, z, timestamp_ns)
+    return ValidBatch(device_id, head.seq, ue_xy, z, timestamp_ns)
 
 
 BULK_MIN = 8
