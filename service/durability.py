@@ -279,8 +279,8 @@ def _history_from_arrays(a: dict[str, np.ndarray]) -> list[LandmarkRow]:
 
 def _pack_arrays(arrays: dict[str, np.ndarray]) -> bytes:
     """Named arrays as ``ARRAYS_MAGIC``, the length of a JSON header, the header (name, dtype,
-    shape per array) and the arrays' bytes back to back: what ``np.savez`` kept, at a tenth of
-    its cost (its zip archive cost ~1 ms per file here, most of a snapshot; bench/RESULTS.md)."""
+    shape per array) and the arrays' bytes back to back: what ``np.savez`` kept, at ~1/5 of its
+    cost (its zip archive took ~1.5 ms per file here, half of a snapshot; bench/RESULTS.md)."""
     header, data = [], []
     for name, value in arrays.items():
         a = np.ascontiguousarray(value)
@@ -337,7 +337,7 @@ def _unframed(magic: bytes, data: bytes, what: str) -> dict[str, np.ndarray]:
 
 
 def encode_history(history: list[LandmarkRow]) -> bytes:
-    """A history chunk file's bytes: magic, CRC32, ``.npz`` of the rows' arrays."""
+    """A history chunk file's bytes: magic, CRC32, the rows' arrays (:func:`_pack_arrays`)."""
     return _framed(HISTORY_MAGIC, _history_arrays(history))
 
 
@@ -358,7 +358,7 @@ def _is_history_chunk(name: str) -> bool:
 
 
 def encode_snapshot(snap: DeviceSnapshot) -> bytes:
-    """The snapshot file's bytes: magic, CRC32 of the rest, an ``.npz`` archive (no pickle).
+    """The snapshot file's bytes: magic, CRC32 of the rest, the arrays (:func:`_pack_arrays`).
 
     With ``snap.history_chunks`` the history is named by its chunk files (module docstring,
     *History chunks*) instead of being stored in the archive."""
