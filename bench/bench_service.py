@@ -40,6 +40,7 @@ use_source_tree()
 from radarmap.filter import GaussianMixture, StepResult  # noqa: E402
 from radarmap.service.config import ServiceConfig  # noqa: E402
 from radarmap.service.core import LatencyHistogram  # noqa: E402
+from radarmap.service.map_wire import len_field, timestamp, varint  # noqa: E402
 from radarmap.service.server import ServiceThread  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -121,18 +122,7 @@ def _header_prefix(device_id: str) -> bytes:
 def _timestamped(prefix: bytes, seq: int, now_ns: int) -> bytes:
     """``prefix`` (field 1) + seq (field 2) + timestamp (field 3), hand-encoded (protobuf's
     encoding; equal to batch_header(), ~3x cheaper)."""
-    sec, nanos = divmod(now_ns, 1_000_000_000)
-    ts = b"\x08" + _varint(sec) + (b"\x10" + _varint(nanos) if nanos else b"")
-    return prefix + b"\x10" + _varint(seq) + b"\x1a" + bytes((len(ts),)) + ts
-
-
-def _varint(v: int) -> bytes:
-    out = bytearray()
-    while v >= 0x80:
-        out.append((v & 0x7F) | 0x80)
-        v >>= 7
-    out.append(v)
-    return bytes(out)
+    return prefix + b"\x10" + varint(seq) + len_field(0x1A, timestamp(now_ns))
 
 
 def _zenoh_load(

@@ -54,6 +54,7 @@ from benchlib import HostCpuMeter
 from radarmap.service.config import ServiceConfig
 from radarmap.service.core import LatencyHistogram
 from radarmap.service.grpc_api import SERVICE_NAME
+from radarmap.service.map_wire import varint
 from radarmap.service.server import ServiceThread
 
 GRPC_PREFIX = "grpc"  # gRPC UEs' device ids: grpc-0000 ... (Zenoh UEs: ue-0000 ...)
@@ -117,7 +118,7 @@ def _grpc_soak_load(
             ue = fleet[i]
             batch = bs._timestamped(prefixes[i], k + 1, stamp_ns)
             batch += ue.bodies[pingpong_index(k, len(ue.bodies), ue.start)]
-            return b"\x0a" + bs._varint(len(batch)) + batch
+            return b"\x0a" + varint(len(batch)) + batch
 
         async def when_due(i: int, k: int, stamps: list, j: int) -> None:
             """Wait until UE i's batch k is due; stamp it (stamps[j]) when first sent."""

@@ -36,7 +36,7 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -135,6 +135,18 @@ class MapSnapshot:
     covs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))
     weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
     birth_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    def landmark_rows(self) -> Iterator[tuple[int, list, list, float, int]]:
+        """Per shown landmark, as Python values: its LandmarkType value, [x, y], the 2x2
+        covariance as nested lists, its weight and its birth id."""
+        return zip(
+            self.types.tolist(),
+            self.xy.tolist(),
+            self.covs.tolist(),
+            self.weights.tolist(),
+            self.birth_ids.tolist(),
+            strict=True,
+        )
 
     def compacted(self) -> MapSnapshot | None:
         """This snapshot with arrays of its own, or None when they are already (a recorded
@@ -394,14 +406,7 @@ def snapshot_proto(device_id: str, snap: MapSnapshot) -> types_pb2.DeviceMap:
         out.updated_time.FromNanoseconds(snap.updated_ns)
     if snap.ue_xy is not None:
         out.ue_pose.position.x_m, out.ue_pose.position.y_m = (float(v) for v in snap.ue_xy)
-    for t, p, c, w, b in zip(
-        snap.types.tolist(),
-        snap.xy.tolist(),
-        snap.covs.tolist(),
-        snap.weights.tolist(),
-        snap.birth_ids.tolist(),
-        strict=True,
-    ):
+    for t, p, c, w, b in snap.landmark_rows():
         lm = out.landmarks.add(type=t + 1, weight=w, birth_id=b)  # LandmarkType + 1 = proto
         lm.position.x_m, lm.position.y_m = p
         (lm.covariance.m00, lm.covariance.m01), (lm.covariance.m10, lm.covariance.m11) = c

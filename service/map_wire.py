@@ -27,7 +27,7 @@ _ONE_BYTE = tuple(bytes((i,)) for i in range(0x80))
 _VIEW_ONLINE = b"\x50" + bytes((types_pb2.MAP_VIEW_ONLINE,))  # field 10, varint
 
 
-def _varint(v: int) -> bytes:
+def varint(v: int) -> bytes:
     """A varint; a negative int64 as its 64-bit two's complement (10 bytes)."""
     if 0 <= v < 0x80:
         return _ONE_BYTE[v]
@@ -49,22 +49,23 @@ def _double(tag: int, v: float) -> bytes:
     return b"" if packed == _ZERO_BITS else bytes((tag,)) + packed
 
 
-def _len_field(tag: int, body: bytes) -> bytes:
-    return bytes((tag,)) + _varint(len(body)) + body
+def len_field(tag: int, body: bytes) -> bytes:
+    """Field ``tag`` (its key byte) of wire type LEN holding ``body``."""
+    return bytes((tag,)) + varint(len(body)) + body
 
 
-def _timestamp(ns: int) -> bytes:
+def timestamp(ns: int) -> bytes:
     """google.protobuf.Timestamp.FromNanoseconds(ns): seconds floored, nanos in [0, 1e9)."""
     seconds, nanos = divmod(ns, 1_000_000_000)
-    return (b"\x08" + _varint(seconds) if seconds else b"") + (
-        b"\x10" + _varint(nanos) if nanos else b""
+    return (b"\x08" + varint(seconds) if seconds else b"") + (
+        b"\x10" + varint(nanos) if nanos else b""
     )
 
 
 def _landmark(t: int, x: float, y: float, cov: list, w: float, birth_id: int) -> bytes:
     """One entry of ``landmarks`` (field 7): key, length and the Landmark."""
     (m00, m01), (m10, m11) = cov
-    bid = b"\x28" + _varint(birth_id) if birth_id else b""
+    bid = b"\x28" + varint(birth_id) if birth_id else b""
     if 0 < t < 0x80 and 0.0 not in (x, y, m00, m01, m10, m11, w):  # -0.0 == 0.0: general path
         return _DENSE_LANDMARK.pack(
             0x3A, _DENSE_BODY + len(bid), 0x08, t, 0x12, 18, 0x09, x, 0x11, y, 0x1A, 36,
@@ -73,38 +74,31 @@ def _landmark(t: int, x: float, y: float, cov: list, w: float, birth_id: int) ->
     pos = _double(0x09, x) + _double(0x11, y)
     cov_body = _double(0x09, m00) + _double(0x11, m01) + _double(0x19, m10) + _double(0x21, m11)
     body = (
-        (b"\x08" + _varint(t) if t else b"")
-        + _len_field(0x12, pos)
-        + _len_field(0x1A, cov_body)
+        (b"\x08" + varint(t) if t else b"")
+        + len_field(0x12, pos)
+        + len_field(0x1A, cov_body)
         + _double(0x21, w)
         + bid
     )
-    return _len_field(0x3A, body)
+    return len_field(0x3A, body)
 
 
 def snapshot_bytes(device_id: str, snap: MapSnapshot) -> bytes:
     """The online view of ``snap`` serialized as a DeviceMap, equal to
     ``snapshot_proto(device_id, snap).SerializeToString()``."""
-    parts = [_len_field(0x0A, device_id.encode())] if device_id else []
+    parts = [len_field(0x0A, device_id.encode())] if device_id else []
     if snap.steps:
-        parts.append(b"\x10" + _varint(snap.steps))
+        parts.append(b"\x10" + varint(snap.steps))
     if snap.last_seq:
-        parts.append(b"\x18" + _varint(snap.last_seq))
+        parts.append(b"\x18" + varint(snap.last_seq))
     if snap.last_batch_ns:
-        parts.append(_len_field(0x22, _timestamp(snap.last_batch_ns)))
+        parts.append(len_field(0x22, timestamp(snap.last_batch_ns)))
     if snap.updated_ns:
-        parts.append(_len_field(0x2A, _timestamp(snap.updated_ns)))
+        parts.append(len_field(0x2A, timestamp(snap.updated_ns)))
     if snap.ue_xy is not None:
         x, y = (float(v) for v in snap.ue_xy)
-        parts.append(_len_field(0x32, _len_field(0x0A, _double(0x09, x) + _double(0x11, y))))
-    for t, (x, y), cov, w, b in zip(
-        snap.types.tolist(),
-        snap.xy.tolist(),
-        snap.covs.tolist(),
-        snap.weights.tolist(),
-        snap.birth_ids.tolist(),
-        strict=True,
-    ):
+        parts.append(len_field(0x32, len_field(0x0A, _double(0x09, x) + _double(0x11, y))))
+    for t, (x, y), cov, w, b in snap.landmark_rows():
         parts.append(_landmark(t + 1, x, y, cov, w, b))  # LandmarkType + 1 = proto
     parts.append(_VIEW_ONLINE)
     return b"".join(parts)
