@@ -17,8 +17,10 @@ either acknowledged later or counted as not sent. Everything targets 127.0.0.1 a
 ``duration * rate`` batches per UE (gRPC UEs also at a deadline).
 
 Every ``--sample-s`` seconds the service processes' RSS (/proc/self/status VmRSS, summed), counters,
-its queue length, the state directory's size, the latency histogram and the host's steal and
-idle shares since the previous sample (``benchlib.HostCpuMeter``) are sampled. Reported, with
+its queue length, the state directory's size, the latency histogram, the host's steal and
+idle shares since the previous sample (``benchlib.HostCpuMeter``) and the services' CPU per
+batch applied since the previous sample, by thread name (``cpu_us_per_batch_by_thread``), are
+sampled. Reported, with
 the host's shares over the whole run:
 ingestion rate, the service's CPU per applied batch by thread name
 (``service_cpu_us_per_batch_by_thread``: each thread's CPU since its process started, start-up
@@ -284,6 +286,7 @@ class SoakProbe:
             "zenoh_dropped": sum(s.zenoh_dropped.values()),
             "grpc_rejected": s.grpc_rejected,
             "counts": counts,
+            "threads_cpu_s": bs.thread_cpu(),
         }
 
     def final(self) -> dict:
@@ -380,21 +383,29 @@ def run_soak(args) -> dict:
         window_host: HostCpuMeter | None = None  # since the previous sample
         prev_counts = sum(p.call("sample")["counts"] for p in probes)
         prev_applied, prev_t = 0, 0.0
+        prev_threads: dict[str, float] = {}
         zres = gres = None
         t_load_end = None
         drain_deadline = None
 
         def read() -> tuple[dict, list[dict]]:
-            """Every service's sample, and their sums."""
+            """Every service's sample, and their sums (per-thread CPU summed by name)."""
             parts = [p.call("sample") for p in probes]
-            return {k: sum(x[k] for x in parts) for k in parts[0]}, parts
+            threads: dict[str, float] = {}
+            for x in parts:
+                for name, cpu_s in x.pop("threads_cpu_s").items():
+                    threads[name] = threads.get(name, 0.0) + cpu_s
+            return {**{k: sum(x[k] for x in parts) for k in parts[0]}, "threads": threads}, parts
 
         def sample() -> None:
-            nonlocal prev_counts, prev_applied, prev_t, window_host
+            nonlocal prev_counts, prev_applied, prev_t, window_host, prev_threads
             t = time.monotonic() - t0
             state, parts = read()
             win = state["counts"] - prev_counts
             dt = max(t - prev_t, 1e-9)
+            applied = state["applied"] - prev_applied
+            threads = state["threads"]
+            window_cpu = {k: v - prev_threads.get(k, 0.0) for k, v in threads.items()}
             samples.append(
                 {
                     "t_s": round(t, 1),
@@ -409,10 +420,17 @@ def run_soak(args) -> dict:
                     "p50_ms": round(_quantile_ms(edges, win, 0.5), 1),
                     "p99_ms": round(_quantile_ms(edges, win, 0.99), 1),
                     "state_dir_mib": round(dir_mib(state_dir), 1),
+                    # the services' CPU in this window per batch applied in it, by thread
+                    "cpu_us_per_batch_by_thread": {
+                        k: round(1e6 * v / applied, 1)
+                        for k, v in sorted(window_cpu.items(), key=lambda kv: -kv[1])
+                        if applied and v > 0.0
+                    },
                     **(window_host.percentages() if window_host else {}),
                 }
             )
             prev_counts, prev_applied, prev_t = state["counts"], state["applied"], t
+            prev_threads = threads
             window_host = HostCpuMeter()
 
         sample()  # t = 0: before the first batch is applied
