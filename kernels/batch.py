@@ -571,6 +571,22 @@ class StepCapacity:
         """Grow the fused step's slot to the most candidates a UE needed (plus a quarter)."""
         self.fused_slot = max(self.fused_slot, min(F.CAND_SLOT, largest + largest // 4 + 8))
 
+    def fit_fused(self, attempt: Callable[[int], tuple[int, int]]) -> bool:
+        """Run ``attempt(cand_slot)``, one try of the fused step that returns its status
+        (overflow, most candidates of a UE), with the learnt slot, and redo it with the slot
+        grown to what a UE needed while one needed more than its slot held. False when a UE
+        is beyond the fused limits (the multi-launch step must take the batch)."""
+        cand_slot = self.fused_slot or 128
+        while True:
+            overflow, largest = attempt(cand_slot)
+            if overflow == 0:
+                self.learn_fused(largest)
+                return True
+            if largest <= cand_slot or largest > F.CAND_SLOT:
+                return False
+            self.learn_fused(largest)
+            cand_slot = self.fused_slot
+
 
 def _headroom(n: int) -> int:
     return n + n // 4 + 64
@@ -909,21 +925,20 @@ class DeviceMixtureBatch:
         """The step as one fused launch (plus compaction); None when a UE does not fit the
         fused limits (the state is then unchanged). A slot too small for a UE's candidates
         is grown to what it needed and the step redone."""
-        cand_slot = self.capacity.fused_slot or 128
-        while True:
+        tried: list[tuple[Mixtures, DeviceStepOutput]] = []
+
+        def attempt(cand_slot: int) -> tuple[int, int]:
             status = wp.zeros(2, dtype=wp.int32, device=self.device)
-            new, out = self._fused_attempt(ue, det_off, z, cand_slot, status)
+            tried.append(self._fused_attempt(ue, det_off, z, cand_slot, status))
             overflow, largest = (int(v) for v in status.numpy())
             stage("fused")
-            if overflow == 0:
-                self.capacity.learn_fused(largest)
-                self.mixtures = new
-                self._host_counts = None
-                return out
-            if largest <= cand_slot or largest > F.CAND_SLOT:
-                return None
-            self.capacity.learn_fused(largest)
-            cand_slot = self.capacity.fused_slot
+            return overflow, largest
+
+        if not self.capacity.fit_fused(attempt):
+            return None
+        self.mixtures, out = tried[-1]
+        self._host_counts = None
+        return out
 
     def _fused_attempt(
         self, ue: wp.array, det_off: wp.array, z: wp.array, cand_slot: int, status: wp.array
@@ -1173,18 +1188,14 @@ class WarpBatchStepper(FlatBatchStepper):
         writes = [status, gated, *(a for a, _ in padded), *(a for a, _ in counts_out),
                   scratch.get("next_ids", B, wp.int64)]  # fmt: skip
         block_dim = self.block_dim or 1
-        cand_slot = self.capacity.fused_slot or 128
-        while True:
+
+        def attempt(cand_slot: int) -> tuple[int, int]:
             status_view[:2] = 0
             launch_fused_step(scratch, c, block_dim, B, n_comp, n_det, cand_slot, reads, writes)
-            overflow, largest = (int(v) for v in status_view[:2])
-            if overflow == 0:
-                break
-            if largest <= cand_slot or largest > F.CAND_SLOT:
-                return None
-            self.capacity.learn_fused(largest)
-            cand_slot = self.capacity.fused_slot
-        self.capacity.learn_fused(largest)
+            return int(status_view[0]), int(status_view[1])
+
+        if not self.capacity.fit_fused(attempt):
+            return None
         n_post, total = (view[:B].astype(np.int64) for _, view in (counts_out[0], counts_out[2]))
         off = segment_offsets(total)
         first = np.arange(B, dtype=np.int64) * J_max + 2 * det_off[:B]
