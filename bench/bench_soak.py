@@ -16,20 +16,18 @@ UNAVAILABLE / DEADLINE_EXCEEDED) with the same seqs after a back-off, so a refus
 either acknowledged later or counted as not sent. Everything targets 127.0.0.1 and stops after
 ``duration * rate`` batches per UE (gRPC UEs also at a deadline).
 
-Every ``--sample-s`` seconds the service processes' RSS (/proc/self/status VmRSS, summed), counters,
-its queue length, the state directory's size, the latency histogram, the host's steal and
-idle shares since the previous sample (``benchlib.HostCpuMeter``) and the services' CPU per
+Every ``--sample-s`` seconds the service processes' RSS (/proc/self/status VmRSS, summed),
+counters, its queue length, the state directory's size, the latency histogram, the host's steal
+and idle shares since the previous sample (``benchlib.HostCpuMeter``) and the services' CPU per
 batch applied since the previous sample, by thread name (``cpu_us_per_batch_by_thread``), are
-sampled. Reported, with
-the host's shares over the whole run:
-ingestion rate, the service's CPU per applied batch by thread name
-(``service_cpu_us_per_batch_by_thread``: each thread's CPU since its process started, start-up
-included), publish-to-map latency p50/p90/p99/max (the service's histogram: UE batch
-timestamp -> device map updated), batches lost (Zenoh: published - applied - refused-and-counted;
-gRPC: acknowledged - applied, per device), RSS first/last/max and its slope over the second
-half of the load ("flat": the fitted growth over that half is within max(3 residual std, 2 MiB)),
-and, after the run, a restart on the same state directory that must restore every device's
-applied step count.
+sampled. Reported, with the host's shares over the whole run: ingestion rate, the service's CPU
+per applied batch by thread name (``service_cpu_us_per_batch_by_thread``: each thread's CPU
+since its process started, start-up included), publish-to-map latency p50/p90/p99/max (the
+service's histogram: UE batch timestamp -> device map updated), batches lost (Zenoh: published -
+applied - refused-and-counted; gRPC: acknowledged - applied, per device), RSS first/last/max and
+its slope over the second half of the load ("flat": the fitted growth over that half is within
+max(3 residual std, 2 MiB)), and, after the run, a restart on the same state directory that must
+restore every device's applied step count.
 """
 
 from __future__ import annotations
