@@ -539,7 +539,9 @@ def _grpc_load(targets, mode, concurrency, per_message, duration, devices, queue
 
 def bench_grpc(args) -> dict:
     cfgs = [
-        _service_config(args, k, zenoh_mode="off", max_pending_per_device=10**9)
+        _service_config(
+            args, k, zenoh_mode="off", max_pending_per_device=10**9, max_pending_total=10**9
+        )
         for k in range(args.partitions)
     ]
     ctx = mp.get_context("spawn")

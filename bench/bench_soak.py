@@ -281,6 +281,7 @@ class SoakProbe:
             "accepted": s.accepted,
             "applied": s.applied,
             "pending": core.pending_total,
+            "backpressure_s": core.stats_proto().backpressure_seconds,
             "zenoh_dropped": sum(s.zenoh_dropped.values()),
             "grpc_rejected": s.grpc_rejected,
             "counts": counts,
@@ -297,6 +298,7 @@ class SoakProbe:
             "dropped": dict(s.zenoh_dropped),
             "zenoh_received": s.zenoh_received,
             "grpc_rejected": s.grpc_rejected,
+            "backpressure_s": self.core.stats_proto().backpressure_seconds,
             "latency": s.latency.state(),
             "cpu_s": time.process_time(),
             "threads_cpu_s": bs.thread_cpu(),
@@ -335,6 +337,7 @@ def _service_configs(args, state_dir: str) -> list[ServiceConfig]:
             fsync_interval_ms=args.fsync_interval_ms,
             snapshot_interval_s=args.snapshot_interval_s,
             max_pending_per_device=args.max_pending,
+            max_pending_total=args.max_pending_total,
         )
         for k in range(parts)
     ]
@@ -413,6 +416,7 @@ def run_soak(args) -> dict:
                     "applied": state["applied"],
                     "applied_per_s": round((state["applied"] - prev_applied) / dt, 1),
                     "pending": state["pending"],
+                    "backpressure_s": round(state["backpressure_s"], 1),
                     "zenoh_dropped": state["zenoh_dropped"],
                     "grpc_rejected": state["grpc_rejected"],
                     "p50_ms": round(_quantile_ms(edges, win, 0.5), 1),
@@ -484,6 +488,8 @@ def run_soak(args) -> dict:
         "state_dir": state_dir,
         "fsync": f"{args.fsync} {args.fsync_interval_ms} ms",
         "max_pending_per_device": args.max_pending,
+        "max_pending_total": args.max_pending_total,
+        "backpressure_s_partitions": [round(f["backpressure_s"], 1) for f in finals],
         "load_s": round(t_load_end or 0.0, 1),
         "drained_s": round(drained_at, 1),
         "accepted": sum(f["accepted"] for f in finals),
@@ -586,6 +592,12 @@ def main() -> int:
     p.add_argument("--snapshot-interval-s", type=float, default=30.0)
     p.add_argument(
         "--max-pending", type=int, default=4096, help="max_pending_per_device (overload runs)"
+    )
+    p.add_argument(
+        "--max-pending-total",
+        type=int,
+        default=ServiceConfig.max_pending_total,
+        help="max_pending_total of each partition (back-pressure bound)",
     )
     p.add_argument("--sample-s", type=float, default=5.0)
     p.add_argument("--drain-timeout", type=float, default=300.0)

@@ -50,6 +50,7 @@ class ServiceConfig:
     auto_create: bool = True
     history_steps: int = 2000
     max_pending_per_device: int = 4096
+    max_pending_total: int = 16384  # this many waiting batches: ingestion pauses (back-pressure)
     max_detections: int = 1024
     batch_linger_ms: float = 10.0
     batch_min_devices: int = 64  # fewer ready devices: linger batch_linger_ms before a step
@@ -84,6 +85,7 @@ class ServiceConfig:
         for name in (
             "history_steps",
             "max_pending_per_device",
+            "max_pending_total",
             "max_detections",
             "max_batch_devices",
             "batch_min_devices",
@@ -141,6 +143,11 @@ _HELP = {
     "auto_create": "create unknown devices with the default config on their first batch",
     "history_steps": "per-device landmark history kept for post-processing (steps)",
     "max_pending_per_device": "accepted-but-unapplied batches per device before RESOURCE_EXHAUSTED",
+    "max_pending_total": "accepted-but-unapplied batches of all devices at which ingestion "
+    "pauses until the filter catches up (back-pressure, nothing is refused or dropped): the "
+    "Zenoh reception stops taking samples, so reliable BLOCK publishers block, and gRPC pushes "
+    "and streams wait (a push past its deadline ends DEADLINE_EXCEEDED, unaccepted). Bounds "
+    "the memory and the latency of an overloaded service",
     "max_detections": "maximum detections per batch",
     "batch_linger_ms": "at most how long the step loop waits for more devices before a step "
     "while fewer than --batch-min-devices are ready (it starts once that many are): a step "

@@ -433,6 +433,7 @@ class Stats:
         self.zenoh_dropped: dict[str, int] = {}
         self.stepper_calls = 0
         self.maps_published = 0
+        self.backpressure_seconds = 0.0  # time with max_pending_total batches waiting
         self.step_seconds = 0.0  # step thread time in filter steps
         self.record_seconds = 0.0  # record thread time (landmarks, maps, hand-off of maps)
         # map updated - batch timestamp, per applied batch that has a timestamp
@@ -459,6 +460,8 @@ class MappingCore:
         self._steppers: dict[tuple, object] = {}
         self._ready: dict[str, None] = {}  # devices with pending batches, in arrival order
         self._pending_total = 0
+        self._full_since: float | None = None  # when pending_total reached max_pending_total
+        self._room: asyncio.Event | None = None  # set while below max_pending_total
         self._wake: asyncio.Event | None = None
         self._task: asyncio.Task | None = None
         self._closing = False
@@ -481,6 +484,8 @@ class MappingCore:
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> None:
         self._wake = asyncio.Event()
+        self._room = asyncio.Event()
+        self._room.set()
         self._gate = asyncio.Lock()
         self._task = asyncio.get_running_loop().create_task(self._run(), name="step-loop")
 
@@ -499,6 +504,35 @@ class MappingCore:
     @property
     def pending_total(self) -> int:
         return self._pending_total
+
+    # -- back-pressure -------------------------------------------------------------------
+    @property
+    def backlogged(self) -> bool:
+        """``max_pending_total`` accepted batches wait for a step: ingestion should pause
+        (:meth:`wait_for_room`; the Zenoh rx threads poll :attr:`pending_total`)."""
+        return self._pending_total >= self.config.max_pending_total
+
+    async def wait_for_room(self) -> None:
+        """Loop thread: return once fewer than ``max_pending_total`` batches wait for a step
+        (at once when they do). gRPC pushes and streams wait here before :meth:`accept`, so an
+        overloaded service slows its clients down (a stream is then not read, and HTTP/2 flow
+        control holds its sender) instead of queueing without bound."""
+        while self.backlogged and self._room is not None:
+            await self._room.wait()
+
+    def _pending_changed(self, delta: int) -> None:
+        """Count ``delta`` more (or fewer) waiting batches and track the bound."""
+        self._pending_total += delta
+        full = self._pending_total >= self.config.max_pending_total
+        if full and self._full_since is None:
+            self._full_since = time.monotonic()
+            if self._room is not None:
+                self._room.clear()
+        elif not full and self._full_since is not None:
+            self.stats.backpressure_seconds += time.monotonic() - self._full_since
+            self._full_since = None
+            if self._room is not None:
+                self._room.set()
 
     # -- devices -------------------------------------------------------------------------
     def create_device(
@@ -549,7 +583,7 @@ class MappingCore:
         for _, fut in device.pending:
             if fut is not None and not fut.done():
                 fut.set_exception(DeviceNotFound(f"device_id: {device_id!r} was deleted"))
-        self._pending_total -= discarded
+        self._pending_changed(-discarded)
         device.pending.clear()
         self._ready.pop(device_id, None)
         for event in device.watchers:
@@ -672,7 +706,7 @@ class MappingCore:
         batch.received_ns = time.time_ns()
         fut = asyncio.get_running_loop().create_future() if want_future else None
         device.pending.append((batch, fut))
-        self._pending_total += 1
+        self._pending_changed(1)
         self._ready[batch.device_id] = None
         self.stats.accepted += 1
         if self._wake is not None:
@@ -768,13 +802,14 @@ class MappingCore:
                 continue
             batch, fut = device.pending.popleft()
             device.stepped_at = time.monotonic()
-            self._pending_total -= 1
             if not device.pending:
                 self._ready.pop(device_id, None)
             else:  # move to the back: round-robin fairness across steps
                 self._ready.pop(device_id)
                 self._ready[device_id] = None
             work.append((device, batch, fut))
+        if work:
+            self._pending_changed(-len(work))
         return work
 
     def warm_up(self) -> None:
@@ -906,6 +941,8 @@ class MappingCore:
             pending_batches=self._pending_total,
             backend=self.config.backend,
             zenoh_maps_published=s.maps_published,
+            backpressure_seconds=s.backpressure_seconds
+            + (0.0 if self._full_since is None else time.monotonic() - self._full_since),
         )
         out.zenoh_dropped_by_reason.update(s.zenoh_dropped)
         return out

@@ -98,6 +98,8 @@ class MappingServicer(pb_grpc.MappingServiceServicer):
                     "batch", f"not a PushBatchRequest holding a DetectionBatch ({exc})"
                 ) from None
             await self._allow(context, "PushBatch", batch.device_id)
+            if self.core.backlogged:  # back-pressure: hold the call until the filter catches up
+                await self.core.wait_for_room()
             result = self.core.accept(batch, want_future=wait_for_step, raw=raw)
             await self.core.wait_durable(result.ticket)  # acknowledge only what is kept
             applied = False
@@ -121,7 +123,8 @@ class MappingServicer(pb_grpc.MappingServiceServicer):
         index = 0
         tickets: dict[int, tuple[int, int]] = {}  # shard -> highest ticket
         max_det = self.core.config.max_detections
-        accept = self.core.accept
+        core = self.core
+        accept = core.accept
         try:
             async for message in request_iterator:
                 if not isinstance(message, bytes):
@@ -139,6 +142,8 @@ class MappingServicer(pb_grpc.MappingServiceServicer):
                     except DecodeError as exc:
                         raise ValidationError(path, f"not a DetectionBatch ({exc})") from None
                     await self._allow(context, "StreamBatches", batch.device_id)
+                    if core.backlogged:  # back-pressure: stop reading the stream for a while
+                        await core.wait_for_room()
                     result = accept(batch, raw=raw)
                     index += 1
                     if result.duplicate:

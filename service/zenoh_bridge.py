@@ -41,6 +41,8 @@ RX_CAPACITY = 16384
 """Samples Zenoh may queue for the rx thread before it back-pressures the publishers."""
 RX_BULK = 512
 """Most samples the rx thread decodes per hand-off to the loop."""
+RX_PAUSE_S = 0.001
+"""While the service is backlogged, the rx thread checks for room this often."""
 
 
 def zenoh_session_config(cfg: ServiceConfig) -> Any:
@@ -162,7 +164,7 @@ class ZenohBridge:
         self._queryables: list[Any] = []
         self._inbox: deque = deque()
         self._scheduled = False
-        self._received = 0  # Zenoh thread only; copied to stats on the loop
+        self._ingest_stopping = False  # stop_ingest: take what is queued, ignoring the bound
         self._last_log: dict[str, float] = {}
         self._map_thread: MapPublisher | None = None
 
@@ -215,6 +217,7 @@ class ZenohBridge:
 
     def stop_ingest(self) -> None:
         """Stop taking new samples (the session stays open to publish the final maps)."""
+        self._ingest_stopping = True
         for subscriber in self._subscribers:
             subscriber.undeclare()  # its rx thread takes what is queued, then ends
         self._subscribers = []
@@ -239,18 +242,31 @@ class ZenohBridge:
         """rx thread: block for a sample (without the GIL), linger ``zenoh_rx_linger_ms`` for
         more, then take every queued one (up to RX_BULK), decode and validate them as one
         bulk, and hand the bulk to the loop. Without the linger, samples spread in time arrive
-        one per bulk, and each costs a loop wake-up and a GIL hand-over of its own."""
+        one per bulk, and each costs a loop wake-up and a GIL hand-over of its own.
+
+        Back-pressure: a bulk takes no more samples than ``max_pending_total`` leaves room
+        for, and while there is none the thread takes nothing. The samples then wait in
+        Zenoh's channel (RX_CAPACITY); once it is full, Zenoh stops reading the publishers'
+        links, and a publisher with CongestionControl.BLOCK blocks in ``put`` until the
+        filter catches up. Nothing is dropped, and the backlog, its memory and its latency
+        stay bounded."""
         try_recv = handler.try_recv
         inbox = self._inbox
+        core = self.core
+        limit = self.cfg.max_pending_total
         linger_s = self.cfg.zenoh_rx_linger_ms / 1000.0
         while True:
+            while core.pending_total + len(inbox) >= limit and not self._ingest_stopping:
+                time.sleep(RX_PAUSE_S)
             try:
                 samples = [handler.recv()]
             except Exception:  # ZError: the subscriber was undeclared and the queue is empty
                 return
             if linger_s > 0:
                 time.sleep(linger_s)
-            while len(samples) < RX_BULK:
+            room = limit - core.pending_total - len(inbox)
+            bulk = RX_BULK if self._ingest_stopping else min(RX_BULK, room)
+            while len(samples) < bulk:
                 sample = try_recv()
                 if sample is None:
                     break

@@ -1097,3 +1097,105 @@ def test_a_failing_stepper_fails_its_batches_and_the_loop_goes_on(scans):
     asyncio.run(main())
     assert core.stats.applied == 1
     assert core.devices["good"].snapshot.steps == 1 and core.devices["bad"].snapshot.steps == 0
+
+
+# -- back-pressure ---------------------------------------------------------------------------
+
+
+class GatedStepper:
+    """The numpy stepper, holding every step until ``gate`` is set (a filter that has fallen
+    behind, made deterministic)."""
+
+    gate = threading.Event()
+
+    def __init__(self, config):
+        from radarmap.filter import NumpyBatchStepper
+
+        self.inner = NumpyBatchStepper(config)
+
+    def step(self, states, ue_xy, detections):
+        assert self.gate.wait(30), "the test never opened the gate"
+        return self.inner.step(states, ue_xy, detections)
+
+
+@pytest.fixture()
+def gated_service():
+    """A service whose filter is held by GatedStepper.gate, with max_pending_total = 8."""
+    from radarmap.filter.config import preset_config
+
+    GatedStepper.gate.clear()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = ServiceConfig(
+        grpc_address="127.0.0.1:0",
+        zenoh_listen=[endpoint],
+        backend="numpy",
+        max_pending_total=8,
+        batch_linger_ms=0,
+        batch_min_devices=1,
+    )
+    svc = ServiceThread(cfg, GatedStepper, preset_config("paper"))
+    GatedStepper.gate.set()  # the start-up's warm-up steps pass
+    svc.start()
+    GatedStepper.gate.clear()
+    svc.endpoint = endpoint
+    try:
+        yield svc
+    finally:
+        GatedStepper.gate.set()
+        svc.stop()
+
+
+def test_zenoh_reception_pauses_at_max_pending_total_and_loses_nothing(gated_service):
+    """While the filter is held, the rx thread takes no more samples than max_pending_total
+    leaves room for (the rest wait in Zenoh); once it runs again, every sample is applied."""
+    core = gated_service.core
+    with UePublisher("bp-zen", connect=[gated_service.endpoint]) as pub:
+        time.sleep(0.5)
+        for k in range(40):
+            pub.publish_scan((60.0, 36.0), [(2.0 + 0.01 * k, 1.5)])
+        # one batch is in the held step, max_pending_total = 8 wait: the 31 others stay in Zenoh
+        wait_for(lambda: core.stats.zenoh_received == 9, what="9 samples taken")
+        time.sleep(0.3)
+        assert core.stats.zenoh_received == 9 and core.pending_total == 8
+        assert core.stats_proto().backpressure_seconds > 0.2
+        GatedStepper.gate.set()
+        wait_for(lambda: core.stats.applied == 40, what="all 40 samples applied")
+    device = core.devices["bp-zen"]
+    assert device.snapshot.steps == 40 and device.last_accepted == 40
+    assert core.stats.zenoh_dropped == {} and core.pending_total == 0
+
+
+def test_grpc_pushes_wait_at_max_pending_total_and_a_late_one_is_not_accepted(gated_service):
+    """Backlogged: a push waits for room and, past its deadline, ends DEADLINE_EXCEEDED having
+    changed nothing; a stream is not read further until there is room; nothing is lost."""
+    core = gated_service.core
+    with RadarmapClient(gated_service.target, timeout_s=20) as client:
+        for seq in range(1, 10):  # one in the held step, 8 waiting
+            client.push(batch("bp-a", seq))
+        assert core.pending_total == 8 and core.backlogged
+        code, _ = code_of(lambda: client.push(batch("bp-b", 1), timeout_s=0.5))
+        assert code == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert "bp-b" not in core.devices and core.stats.accepted == 9
+        streamed: list = []
+        sender = threading.Thread(
+            target=lambda: streamed.append(
+                client.stream([batch("bp-c", s) for s in range(1, 6)], per_message=1)
+            )
+        )
+        sender.start()
+        time.sleep(0.5)
+        assert not streamed and "bp-c" not in core.devices  # waiting for room, not accepted
+        GatedStepper.gate.set()
+        sender.join(20)
+        assert streamed and streamed[0].accepted == 5
+        again = client.push(batch("bp-b", 1))
+        assert not again.duplicate and again.device_created
+        wait_for(lambda: core.stats.applied == 15, what="all 15 batches applied")
+    steps = {d: core.devices[d].snapshot.steps for d in ("bp-a", "bp-b", "bp-c")}
+    assert steps == {"bp-a": 9, "bp-b": 1, "bp-c": 5}
+    assert core.stats_proto().backpressure_seconds > 0.5 and not core.backlogged
+
+
+def test_config_checks_max_pending_total():
+    with pytest.raises(ValueError, match="max_pending_total"):
+        ServiceConfig(max_pending_total=0).validate()

@@ -214,7 +214,7 @@ class DeviceInfo(_message.Message):
     def __init__(self, device_id: _Optional[str] = ..., config: _Optional[_Union[FilterConfig, _Mapping]] = ..., steps: _Optional[int] = ..., last_accepted_seq: _Optional[int] = ..., pending_batches: _Optional[int] = ..., duplicate_batches: _Optional[int] = ..., rejected_batches: _Optional[int] = ..., auto_created: _Optional[bool] = ..., create_time: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ...) -> None: ...
 
 class ServiceStats(_message.Message):
-    __slots__ = ("devices", "batches_accepted", "batches_applied", "batches_duplicate", "grpc_rejected", "zenoh_samples_received", "zenoh_samples_dropped", "zenoh_dropped_by_reason", "stepper_calls", "pending_batches", "backend", "zenoh_maps_published")
+    __slots__ = ("devices", "batches_accepted", "batches_applied", "batches_duplicate", "grpc_rejected", "zenoh_samples_received", "zenoh_samples_dropped", "zenoh_dropped_by_reason", "stepper_calls", "pending_batches", "backend", "zenoh_maps_published", "backpressure_seconds")
     class ZenohDroppedByReasonEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -234,6 +234,7 @@ class ServiceStats(_message.Message):
     PENDING_BATCHES_FIELD_NUMBER: _ClassVar[int]
     BACKEND_FIELD_NUMBER: _ClassVar[int]
     ZENOH_MAPS_PUBLISHED_FIELD_NUMBER: _ClassVar[int]
+    BACKPRESSURE_SECONDS_FIELD_NUMBER: _ClassVar[int]
     devices: int
     batches_accepted: int
     batches_applied: int
@@ -246,4 +247,5 @@ class ServiceStats(_message.Message):
     pending_batches: int
     backend: str
     zenoh_maps_published: int
-    def __init__(self, devices: _Optional[int] = ..., batches_accepted: _Optional[int] = ..., batches_applied: _Optional[int] = ..., batches_duplicate: _Optional[int] = ..., grpc_rejected: _Optional[int] = ..., zenoh_samples_received: _Optional[int] = ..., zenoh_samples_dropped: _Optional[int] = ..., zenoh_dropped_by_reason: _Optional[_Mapping[str, int]] = ..., stepper_calls: _Optional[int] = ..., pending_batches: _Optional[int] = ..., backend: _Optional[str] = ..., zenoh_maps_published: _Optional[int] = ...) -> None: ...
+    backpressure_seconds: float
+    def __init__(self, devices: _Optional[int] = ..., batches_accepted: _Optional[int] = ..., batches_applied: _Optional[int] = ..., batches_duplicate: _Optional[int] = ..., grpc_rejected: _Optional[int] = ..., zenoh_samples_received: _Optional[int] = ..., zenoh_samples_dropped: _Optional[int] = ..., zenoh_dropped_by_reason: _Optional[_Mapping[str, int]] = ..., stepper_calls: _Optional[int] = ..., pending_batches: _Optional[int] = ..., backend: _Optional[str] = ..., zenoh_maps_published: _Optional[int] = ..., backpressure_seconds: _Optional[float] = ...) -> None: ...
