@@ -461,7 +461,9 @@ class MappingCore:
         self._ready: dict[str, None] = {}  # devices with pending batches, in arrival order
         self._pending_total = 0
         self._full_since: float | None = None  # when pending_total reached max_pending_total
-        self._room: asyncio.Event | None = None  # set while below max_pending_total
+        self._room: asyncio.Event | None = None  # set while not backlogged (loop thread)
+        self.room_open = threading.Event()  # the same, for the Zenoh rx threads
+        self.room_open.set()
         self._wake: asyncio.Event | None = None
         self._task: asyncio.Task | None = None
         self._closing = False
@@ -508,29 +510,34 @@ class MappingCore:
     # -- back-pressure -------------------------------------------------------------------
     @property
     def backlogged(self) -> bool:
-        """``max_pending_total`` accepted batches wait for a step: ingestion should pause
-        (:meth:`wait_for_room`; the Zenoh rx threads poll :attr:`pending_total`)."""
-        return self._pending_total >= self.config.max_pending_total
+        """Ingestion is paused: ``max_pending_total`` accepted batches waited for a step, and
+        fewer than ``max_pending_total - max_pending_total // 8`` do not yet (the margin makes
+        the pauses few and long rather than one per step). gRPC pushes wait in
+        :meth:`wait_for_room`; the Zenoh rx threads wait on :attr:`room_open`."""
+        return self._full_since is not None
 
     async def wait_for_room(self) -> None:
-        """Loop thread: return once fewer than ``max_pending_total`` batches wait for a step
-        (at once when they do). gRPC pushes and streams wait here before :meth:`accept`, so an
-        overloaded service slows its clients down (a stream is then not read, and HTTP/2 flow
-        control holds its sender) instead of queueing without bound."""
-        while self.backlogged and self._room is not None:
+        """Loop thread: return once ingestion is not paused (at once when it is not). gRPC
+        pushes and streams wait here before :meth:`accept`, so an overloaded service slows its
+        clients down (a stream is then not read, and HTTP/2 flow control holds its sender)
+        instead of queueing without bound."""
+        while self._full_since is not None and self._room is not None:
             await self._room.wait()
 
     def _pending_changed(self, delta: int) -> None:
-        """Count ``delta`` more (or fewer) waiting batches and track the bound."""
+        """Count ``delta`` more (or fewer) waiting batches; pause or resume ingestion."""
         self._pending_total += delta
-        full = self._pending_total >= self.config.max_pending_total
-        if full and self._full_since is None:
-            self._full_since = time.monotonic()
-            if self._room is not None:
-                self._room.clear()
-        elif not full and self._full_since is not None:
+        limit = self.config.max_pending_total
+        if self._full_since is None:
+            if self._pending_total >= limit:
+                self._full_since = time.monotonic()
+                self.room_open.clear()
+                if self._room is not None:
+                    self._room.clear()
+        elif self._pending_total <= limit - max(1, limit // 8):
             self.stats.backpressure_seconds += time.monotonic() - self._full_since
             self._full_since = None
+            self.room_open.set()
             if self._room is not None:
                 self._room.set()
 

@@ -42,7 +42,8 @@ RX_CAPACITY = 16384
 RX_BULK = 512
 """Most samples the rx thread decodes per hand-off to the loop."""
 RX_PAUSE_S = 0.001
-"""While the service is backlogged, the rx thread checks for room this often."""
+"""How long the rx thread sleeps while the loop has yet to accept the samples that filled
+the room left under max_pending_total."""
 
 
 def zenoh_session_config(cfg: ServiceConfig) -> Any:
@@ -245,7 +246,8 @@ class ZenohBridge:
         one per bulk, and each costs a loop wake-up and a GIL hand-over of its own.
 
         Back-pressure: a bulk takes no more samples than ``max_pending_total`` leaves room
-        for, and while there is none the thread takes nothing. The samples then wait in
+        for, and while there is none, or ingestion is paused (MappingCore.backlogged), the
+        thread takes nothing. The samples then wait in
         Zenoh's channel (RX_CAPACITY); once it is full, Zenoh stops reading the publishers'
         links, and a publisher with CongestionControl.BLOCK blocks in ``put`` until the
         filter catches up. Nothing is dropped, and the backlog, its memory and its latency
@@ -255,9 +257,15 @@ class ZenohBridge:
         core = self.core
         limit = self.cfg.max_pending_total
         linger_s = self.cfg.zenoh_rx_linger_ms / 1000.0
+        room_open = core.room_open
         while True:
-            while core.pending_total + len(inbox) >= limit and not self._ingest_stopping:
-                time.sleep(RX_PAUSE_S)
+            while not self._ingest_stopping:
+                if not room_open.is_set():
+                    room_open.wait(0.05)  # without the GIL; wakes when the filter catches up
+                elif core.pending_total + len(inbox) >= limit:
+                    time.sleep(RX_PAUSE_S)
+                else:
+                    break
             try:
                 samples = [handler.recv()]
             except Exception:  # ZError: the subscriber was undeclared and the queue is empty
