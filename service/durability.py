@@ -25,11 +25,11 @@ records are never appended to a segment written by an earlier process.
 
 **fsync policy** (``fsync=``):
 
-* ``always``: a flusher thread fsyncs as soon as a record is written; records written while an
-  fsync runs share the next one. An acknowledgement must wait for :meth:`StateStore.wait` /
-  :meth:`StateStore.wait_async` of the record's ticket, so nothing acknowledged is lost on a
-  power failure.
-* ``interval``: group commit: at most one fsync per shard every ``interval_ms``; the
+* ``always``: a flusher thread writes and fsyncs as soon as a record is appended; records
+  appended while an fsync runs share the next write and fsync. An acknowledgement must wait
+  for :meth:`StateStore.wait` / :meth:`StateStore.wait_async` of the record's ticket, so
+  nothing acknowledged is lost on a power failure.
+* ``interval``: group commit: at most one write and fsync per shard every ``interval_ms``; the
   acknowledgement also waits for the fsync that covers its record (adds up to ``interval_ms``
   of latency, amortises fsync over every record of the interval).
 * ``never``: records go to the OS page cache only (one ``write`` each, so they survive a crash
@@ -70,8 +70,11 @@ again.
 **Errors.** Any failure to create, write or fsync (an unwritable directory, ENOSPC, EIO) raises
 :class:`DurabilityError` naming the path; after a write or fsync failure the store refuses every
 later append (an fsync error cannot be retried safely), so the caller answers UNAVAILABLE
-instead of acknowledging what it cannot keep. Restart after fixing the disk; recovery cuts any
-torn tail.
+instead of acknowledging what it cannot keep. With ``always`` and ``interval`` a record is
+written by the flusher, so a write failure reaches the waiters of its ticket (and every later
+append), not the append itself: the service may have applied that batch in memory, but it never
+acknowledges it, and after a restart it is not there. Restart after fixing the disk; recovery
+cuts any torn tail.
 """
 
 from __future__ import annotations
@@ -757,13 +760,21 @@ def _fsync_dir(path: str) -> None:
 
 
 class _Shard:
+    """One WAL shard. ``lock`` guards the appended records not yet written (``queued``) and
+    the ticket counter; ``io_lock`` (taken before ``lock`` where both are) guards the file:
+    the segments, the active one's descriptor and offset, and ``flushed``."""
+
     def __init__(self, index: int, segments: list[_Segment]) -> None:
         self.index = index
         self.lock = threading.Lock()
+        self.io_lock = threading.Lock()
         self.segments = segments  # oldest first; the last is the active one once opened
         self.fd = -1
         self.offset = 0
-        self.written = 0  # records written (the last ticket's number)
+        self.queued: list[bytes] = []  # frames appended, not yet written to the segment
+        self.queued_records: list[Record] = []  # their coverage entries (bodies left out)
+        self.written = 0  # records appended (the last ticket's number)
+        self.flushed = 0  # records written to the segment file
         self.synced = 0  # records known to be on stable storage
 
 
@@ -868,7 +879,7 @@ class StateStore:
         return result
 
     def _open_segment(self, shard: _Shard) -> None:
-        """Start a new segment (shard lock held, or before any append)."""
+        """Start a new segment (``io_lock`` held, or before any append)."""
         number = shard.segments[-1].number + 1 if shard.segments else 1
         path = os.path.join(self._wal_dir(), f"{shard.index:02d}-{number:08d}.log")
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
@@ -885,6 +896,11 @@ class StateStore:
 
     # -- appends -------------------------------------------------------------------------------
     def _append(self, kind: int, incarnation: int, seq: int, device_id: str, body: bytes) -> Ticket:
+        """Queue one record; its ticket. With ``always`` and ``interval`` the flusher thread
+        writes the queued records (one ``write`` for all of them) before it fsyncs: the
+        appending thread, the service's event loop, makes no system call, and so does not
+        give up the GIL and wait to get it back once per record. With ``never`` the record is
+        written at once (its ticket is durable as soon as it is in the page cache)."""
         if self._failed is not None:
             raise self._failed
         if not self._shards:
@@ -894,36 +910,58 @@ class StateStore:
         length = _LENGTH.pack(len(payload))
         frame = _FRAME.pack(len(payload), zlib.crc32(payload, zlib.crc32(length))) + payload
         shard = self._shards[zlib.crc32(ident) % len(self._shards)]
+        record = Record(kind, incarnation, seq, device_id, b"")
+        if self.policy == "never":
+            with shard.io_lock:
+                ticket = self._queue(shard, frame, record)
+                self._write_queued(shard)
+                shard.synced = shard.flushed
+            return ticket
+        ticket = self._queue(shard, frame, record)
+        with self._cond:
+            self._cond.notify_all()
+        return ticket
+
+    def _queue(self, shard: _Shard, frame: bytes, record: Record) -> Ticket:
         with shard.lock:
             if self._failed is not None:
                 raise self._failed
-            segment = shard.segments[-1]
-            try:
-                view = memoryview(frame)
-                while view:
-                    view = view[os.write(shard.fd, view) :]
-            except OSError as exc:
-                self._fail(DurabilityError(segment.path, f"write failed: {exc}", exc.errno))
-                try:  # leave no torn record behind (recovery would cut it anyway)
-                    os.ftruncate(shard.fd, shard.offset)
-                except OSError:
-                    pass
-                raise self._failed from exc
-            shard.offset += len(frame)
+            shard.queued.append(frame)
+            shard.queued_records.append(record)
             shard.written += 1
-            ticket = (shard.index, shard.written)
-            _note(segment.entries, Record(kind, incarnation, seq, device_id, b""))
-            if self.policy == "never":
-                shard.synced = shard.written
-            elif shard.offset >= self.segment_bytes:
-                self._roll(shard)
-        if self.policy != "never":
-            with self._cond:
-                self._cond.notify_all()
-        return ticket
+            return (shard.index, shard.written)
+
+    def _write_queued(self, shard: _Shard) -> None:
+        """Write the shard's queued records to its active segment, in order (``io_lock``
+        held); roll the segment once it passes ``segment_bytes``. A failed write fails the
+        store (DurabilityError) and leaves no torn record behind."""
+        with shard.lock:
+            frames, records, upto = shard.queued, shard.queued_records, shard.written
+            shard.queued, shard.queued_records = [], []
+        if not frames:
+            return
+        data = frames[0] if len(frames) == 1 else b"".join(frames)
+        segment = shard.segments[-1]
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(shard.fd, view) :]
+        except OSError as exc:
+            self._fail(DurabilityError(segment.path, f"write failed: {exc}", exc.errno))
+            try:  # recovery would cut a torn record anyway
+                os.ftruncate(shard.fd, shard.offset)
+            except OSError:
+                pass
+            raise self._failed from exc
+        shard.offset += len(data)
+        shard.flushed = upto
+        for record in records:
+            _note(segment.entries, record)
+        if shard.offset >= self.segment_bytes:
+            self._roll(shard)
 
     def _roll(self, shard: _Shard) -> None:
-        """Seal the active segment (fsynced first) and start the next (shard lock held)."""
+        """Seal the active segment (fsynced first) and start the next (``io_lock`` held)."""
         old = shard.segments[-1]
         try:
             if self.policy != "never":
@@ -933,7 +971,7 @@ class StateStore:
         except OSError as exc:
             self._fail(DurabilityError(old.path, f"segment roll failed: {exc}", exc.errno))
             raise self._failed from exc
-        self._mark_synced(shard, shard.written)
+        self._mark_synced(shard, shard.flushed)
 
     def log_create(self, device_id: str, config: PhdConfig, auto: bool, created_ns: int) -> Ticket:
         """Log a device's creation (explicit or automatic); ``created_ns`` is its incarnation."""
@@ -1042,12 +1080,16 @@ class StateStore:
                 time.sleep(delay)
             last = time.monotonic()
             for shard in self._shards:
-                with shard.lock:
-                    target = shard.written
+                with shard.io_lock:
+                    try:
+                        self._write_queued(shard)
+                    except DurabilityError:
+                        return
+                    target = shard.flushed
                     if target == shard.synced or self._failed is not None:
                         continue
                     fd, path = os.dup(shard.fd), shard.segments[-1].path
-                try:  # outside the lock: appends go on while the disk syncs
+                try:  # outside the lock: writes go on while the disk syncs
                     os.fsync(fd)
                 except OSError as exc:
                     self._fail(DurabilityError(path, f"fsync failed: {exc}", exc.errno))
@@ -1140,17 +1182,17 @@ class StateStore:
             del self._doomed[device_id]
         removed = 0
         for shard in self._shards:
-            with shard.lock:
+            with shard.io_lock:
                 if self._failed is not None:
                     raise self._failed
                 if shard.offset > len(SEGMENT_MAGIC):
-                    self._roll(shard)
+                    self._roll(shard)  # queued records go to the new segment
                 sealed = shard.segments[:-1]
             for seg in sealed:
                 if not all(self._covered(d, inc, s) for d, (inc, s) in seg.entries.items()):
                     break
                 os.remove(seg.path)
-                with shard.lock:
+                with shard.io_lock:
                     shard.segments.remove(seg)
                 removed += 1
         if removed:
@@ -1165,7 +1207,7 @@ class StateStore:
         if self._flusher is not None:
             self._flusher.join()
         for shard in self._shards:
-            with shard.lock:
+            with shard.io_lock:
                 if shard.fd >= 0:
                     os.close(shard.fd)
                     shard.fd = -1

@@ -446,12 +446,14 @@ def test_failing_store_refuses_work_and_acknowledges_nothing_undurable(tmp_path,
                     call()
                 assert info.value.code() == Code.UNAVAILABLE, info.value
             # reads still work, and what was accepted before the failure is applied (a push
-            # is acknowledged once durable, before its step: wait for that)
+            # is acknowledged once durable, before its step: wait for that). Seq 4 was queued
+            # for the WAL before the flusher's write failed: it may be applied in memory, but
+            # it was not acknowledged, and it is not kept (below)
             wait_for(
                 lambda: c.get_map("full-dev", view=ONLINE).last_seq >= 3,
                 what="the batches accepted before the failure applied",
             )
-            assert c.get_map("full-dev", view=ONLINE).last_seq == 3
+            assert c.get_map("full-dev", view=ONLINE).last_seq in (3, 4)
     finally:
         svc.stop()
     rec = recover(state)

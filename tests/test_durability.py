@@ -480,7 +480,9 @@ def test_compaction_keeps_what_a_snapshot_does_not_cover(tmp_path):
     snap = capture_device(Device("a", CONFIG, 10, auto=False))
     snap.created_ns, snap.last_seq = 1, 3
     assert store.write_snapshot(snap)
-    assert store.compact() == 0  # the oldest segment holds b's CREATE: nothing goes
+    # segments: a's CREATE (covered by a's snapshot: it goes), b's CREATE (not covered: it
+    # and every later segment stay, a's covered batches too)
+    assert store.compact() == 1
     store.close()
     rec = recover(tmp_path)
     devices = {d.device_id: d for d in rec}
@@ -519,6 +521,48 @@ def test_disk_full_refuses_every_later_append(tmp_path):
         store.log_batch("d", 3, batch("d", 3).SerializeToString())
     store.close()
     assert seqs(recover(tmp_path).devices[0]) == [1]
+
+
+def test_disk_full_fails_the_waiters_of_queued_records(tmp_path):
+    """With a flusher (interval, always) the write happens there: the append queues, and the
+    failure reaches the waiter of the ticket and every later append."""
+    store, _ = open_store(tmp_path, fsync="interval", interval_ms=1, shards=1)
+    store.log_create("d", CONFIG, auto=False, created_ns=1)
+    store.wait(store.log_batch("d", 1, batch("d", 1).SerializeToString()), timeout_s=10)
+    shard = store._shards[0]
+    full = os.open("/dev/full", os.O_WRONLY)
+    saved = os.dup(shard.fd)
+    os.dup2(full, shard.fd)
+    ticket = store.log_batch("d", 2, batch("d", 2).SerializeToString())
+    with pytest.raises(DurabilityError) as info:
+        store.wait(ticket, timeout_s=10)
+    assert info.value.errno == 28 and info.value.path.endswith(".log")
+    os.dup2(saved, shard.fd)
+    for fd in (full, saved):
+        os.close(fd)
+    with pytest.raises(DurabilityError):
+        store.log_batch("d", 3, batch("d", 3).SerializeToString())
+    store.close()
+    assert seqs(recover(tmp_path).devices[0]) == [1]
+
+
+@pytest.mark.parametrize("fsync", ["always", "interval"])
+def test_flushed_records_keep_their_order_across_segment_rolls(tmp_path, fsync):
+    store, _ = open_store(tmp_path, fsync=fsync, interval_ms=2, shards=2, segment_bytes=600)
+    names = [f"dev-{k}" for k in range(5)]
+    for name in names:
+        store.log_create(name, CONFIG, auto=False, created_ns=1)
+    tickets = []
+    for seq in range(1, 41):
+        for name in names:
+            tickets.append(store.log_batch(name, seq, batch(name, seq).SerializeToString()))
+        if seq % 10 == 0:
+            store.wait(tickets[-1], timeout_s=10)
+    store.close()
+    assert all(store._durable(t) for t in tickets)
+    assert len(os.listdir(tmp_path / "wal")) > 10  # rolled many times
+    devices = {d.device_id: seqs(d) for d in recover(tmp_path).devices}
+    assert devices == {name: list(range(1, 41)) for name in names}
 
 
 # -- fsync policies ------------------------------------------------------------------------------
