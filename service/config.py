@@ -44,6 +44,7 @@ class ServiceConfig:
     zenoh_map_congestion: str = "drop"  # drop: latest-wins map updates; block: never lose one
     zenoh_map_interval_ms: float = 500.0  # drop: at most one map update per device per interval
     zenoh_rx_linger_ms: float = 2.0  # after a sample, wait this long for more (one hand-over)
+    zenoh_max_pause_ms: float = 2000.0  # longest back-pressure hold of Zenoh publishers
     device_patterns: list[str] = field(default_factory=lambda: ["*"])  # service.partition
     backend: str = "vectorized"  # radarmap.filter.vectorized; "numpy" is the reference
     filter_preset: str = "paper"
@@ -98,6 +99,7 @@ class ServiceConfig:
         for name in (
             "zenoh_map_interval_ms",
             "zenoh_rx_linger_ms",
+            "zenoh_max_pause_ms",
             "batch_linger_ms",
             "shutdown_grace_s",
             "fsync_interval_ms",
@@ -133,6 +135,11 @@ _HELP = {
     "zenoh_rx_linger_ms": "after a detection sample arrives, wait this many ms for more before "
     "handing them to the service loop in one bulk (one loop wake-up per bulk, not per sample: "
     "15 %% less CPU in the rx and loop threads at 7 000 samples/s; 0: hand over at once)",
+    "zenoh_max_pause_ms": "longest the Zenoh reception holds the publishers while the service "
+    "is backlogged (--max-pending-total); past it, samples that arrive while it still is are "
+    "dropped and counted (reason backlog). Keep it under the UEs' Zenoh "
+    "transport/link/tx/queue/congestion_control/block/wait_before_close (5 s by default): "
+    "Zenoh closes a link whose BLOCK put waited that long and loses its queued samples",
     "device_patterns": "the device ids this process serves, as Zenoh key-expression chunks, "
     "comma-separated: * (every device), $*0 (ids ending in 0), north-$* (ids starting with "
     "north-). Several processes with disjoint patterns split a fleet (docs/operations.md)",
@@ -144,10 +151,10 @@ _HELP = {
     "history_steps": "per-device landmark history kept for post-processing (steps)",
     "max_pending_per_device": "accepted-but-unapplied batches per device before RESOURCE_EXHAUSTED",
     "max_pending_total": "accepted-but-unapplied batches of all devices at which ingestion "
-    "pauses until the filter catches up (back-pressure, nothing is refused or dropped): the "
-    "Zenoh reception stops taking samples, so reliable BLOCK publishers block, and gRPC pushes "
-    "and streams wait (a push past its deadline ends DEADLINE_EXCEEDED, unaccepted). Bounds "
-    "the memory and the latency of an overloaded service",
+    "pauses until the filter catches up (back-pressure): the Zenoh reception stops taking "
+    "samples, so reliable BLOCK publishers block (for at most --zenoh-max-pause-ms), and gRPC "
+    "pushes and streams wait (a push past its deadline ends DEADLINE_EXCEEDED, unaccepted). "
+    "Bounds the memory and the latency of an overloaded service",
     "max_detections": "maximum detections per batch",
     "batch_linger_ms": "at most how long the step loop waits for more devices before a step "
     "while fewer than --batch-min-devices are ready (it starts once that many are): a step "

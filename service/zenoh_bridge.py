@@ -245,42 +245,69 @@ class ZenohBridge:
         bulk, and hand the bulk to the loop. Without the linger, samples spread in time arrive
         one per bulk, and each costs a loop wake-up and a GIL hand-over of its own.
 
-        Back-pressure: a bulk takes no more samples than ``max_pending_total`` leaves room
-        for, and while there is none, or ingestion is paused (MappingCore.backlogged), the
-        thread takes nothing. The samples then wait in
-        Zenoh's channel (RX_CAPACITY); once it is full, Zenoh stops reading the publishers'
-        links, and a publisher with CongestionControl.BLOCK blocks in ``put`` until the
-        filter catches up. Nothing is dropped, and the backlog, its memory and its latency
-        stay bounded."""
+        Back-pressure (:meth:`_hold`): while the service is backlogged the thread takes no
+        sample, and a bulk takes no more than ``max_pending_total`` leaves room for."""
         try_recv = handler.try_recv
         inbox = self._inbox
         core = self.core
         limit = self.cfg.max_pending_total
         linger_s = self.cfg.zenoh_rx_linger_ms / 1000.0
-        room_open = core.room_open
+        shed = False
         while True:
-            while not self._ingest_stopping:
-                if not room_open.is_set():
-                    room_open.wait(0.05)  # without the GIL; wakes when the filter catches up
-                elif core.pending_total + len(inbox) >= limit:
-                    time.sleep(RX_PAUSE_S)
-                else:
-                    break
+            shed = not self._hold(wait=not shed)  # shedding: no more waiting until there is room
             try:
                 samples = [handler.recv()]
             except Exception:  # ZError: the subscriber was undeclared and the queue is empty
                 return
-            if linger_s > 0:
+            if shed:  # recv may have waited long: is there room now?
+                shed = not self._hold(wait=False)
+            if linger_s > 0 and not shed:
                 time.sleep(linger_s)
             room = limit - core.pending_total - len(inbox)
-            bulk = RX_BULK if self._ingest_stopping else min(RX_BULK, room)
+            bulk = RX_BULK if self._ingest_stopping or shed else min(RX_BULK, room)
             while len(samples) < bulk:
                 sample = try_recv()
                 if sample is None:
                     break
                 samples.append(sample)
-            inbox.extend(self._decode_many(samples))
+            if shed:
+                inbox.extend([("drop", "backlog", f"{len(samples)} samples")] * len(samples))
+            else:
+                inbox.extend(self._decode_many(samples))
             self._wake_loop()
+
+    def _hold(self, wait: bool) -> bool:
+        """rx thread: wait while the service is backlogged (MappingCore.backlogged) or the
+        loop has yet to accept the samples that filled the room under max_pending_total; True
+        once there is room, False after ``zenoh_max_pause_ms`` without any (at once when not
+        ``wait``).
+
+        While the thread waits, samples queue in Zenoh's channel (RX_CAPACITY); once it is
+        full, Zenoh stops reading the publishers' links, so a publisher with
+        CongestionControl.BLOCK blocks in ``put`` until the filter catches up. Zenoh closes a
+        link whose BLOCK ``put`` has waited ``block.wait_before_close`` (5 s by default),
+        losing what was queued on it without a trace (measured: a 8-s hold lost 56 % of
+        40 000 samples), so the hold is bounded: past ``zenoh_max_pause_ms`` the samples that
+        arrive while the service is still backlogged are dropped, counted (reason
+        ``backlog``) and logged, and the links keep flowing."""
+        room_open, core, inbox = self.core.room_open, self.core, self._inbox
+        limit = self.cfg.max_pending_total
+        deadline = None
+        while not self._ingest_stopping:
+            if room_open.is_set() and core.pending_total + len(inbox) < limit:
+                return True
+            if not wait:
+                return False
+            now = time.monotonic()
+            if deadline is None:
+                deadline = now + self.cfg.zenoh_max_pause_ms / 1000.0
+            elif now >= deadline:
+                return False
+            if not room_open.is_set():  # without the GIL; wakes when the filter catches up
+                room_open.wait(min(0.05, deadline - now))
+            else:
+                time.sleep(RX_PAUSE_S)
+        return True
 
     def _wake_loop(self) -> None:
         if not self._scheduled:

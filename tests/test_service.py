@@ -3,6 +3,7 @@ real Zenoh sessions (peer mode, explicit tcp/127.0.0.1 endpoints, multicast scou
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -1118,12 +1119,11 @@ class GatedStepper:
         return self.inner.step(states, ue_xy, detections)
 
 
-@pytest.fixture()
-def gated_service():
+@contextlib.contextmanager
+def held_filter_service(**settings):
     """A service whose filter is held by GatedStepper.gate, with max_pending_total = 8."""
     from radarmap.filter.config import preset_config
 
-    GatedStepper.gate.clear()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = ServiceConfig(
         grpc_address="127.0.0.1:0",
@@ -1132,6 +1132,7 @@ def gated_service():
         max_pending_total=8,
         batch_linger_ms=0,
         batch_min_devices=1,
+        **settings,
     )
     svc = ServiceThread(cfg, GatedStepper, preset_config("paper"))
     GatedStepper.gate.set()  # the start-up's warm-up steps pass
@@ -1143,6 +1144,12 @@ def gated_service():
     finally:
         GatedStepper.gate.set()
         svc.stop()
+
+
+@pytest.fixture()
+def gated_service():
+    with held_filter_service() as svc:
+        yield svc
 
 
 def test_zenoh_reception_pauses_at_max_pending_total_and_loses_nothing(gated_service):
@@ -1163,6 +1170,27 @@ def test_zenoh_reception_pauses_at_max_pending_total_and_loses_nothing(gated_ser
     device = core.devices["bp-zen"]
     assert device.snapshot.steps == 40 and device.last_accepted == 40
     assert core.stats.zenoh_dropped == {} and core.pending_total == 0
+
+
+def test_zenoh_hold_is_bounded_then_samples_are_dropped_and_counted_until_there_is_room():
+    """Past zenoh_max_pause_ms without room the rx thread stops holding the publishers (Zenoh
+    would close their links): what arrives while the service is still backlogged is dropped
+    with the reason "backlog"; once there is room again, samples are taken as before."""
+    with held_filter_service(zenoh_max_pause_ms=300) as svc:
+        core = svc.core
+        with UePublisher("bp-shed", connect=[svc.endpoint]) as pub:
+            time.sleep(0.5)
+            for k in range(40):
+                pub.publish_scan((60.0, 36.0), [(2.0 + 0.01 * k, 1.5)])
+            wait_for(lambda: core.stats.zenoh_dropped.get("backlog") == 31, what="31 shed")
+            GatedStepper.gate.set()
+            wait_for(lambda: core.stats.applied == 9, what="the 9 taken applied")
+            wait_for(lambda: not core.backlogged, what="room again")
+            for k in range(5):
+                pub.publish_scan((60.0, 36.0), [(3.0 + 0.01 * k, 1.5)])
+            wait_for(lambda: core.stats.applied == 14, what="5 more applied")
+        assert core.stats.zenoh_received == 45 and core.stats.zenoh_dropped == {"backlog": 31}
+        assert core.devices["bp-shed"].last_accepted == 45
 
 
 def test_grpc_pushes_wait_at_max_pending_total_and_a_late_one_is_not_accepted(gated_service):
@@ -1196,6 +1224,8 @@ def test_grpc_pushes_wait_at_max_pending_total_and_a_late_one_is_not_accepted(ga
     assert core.stats_proto().backpressure_seconds > 0.5 and not core.backlogged
 
 
-def test_config_checks_max_pending_total():
+def test_config_checks_the_back_pressure_settings():
     with pytest.raises(ValueError, match="max_pending_total"):
         ServiceConfig(max_pending_total=0).validate()
+    with pytest.raises(ValueError, match="zenoh_max_pause_ms"):
+        ServiceConfig(zenoh_max_pause_ms=float("nan")).validate()
