@@ -281,6 +281,7 @@ class SoakProbe:
             "accepted": s.accepted,
             "applied": s.applied,
             "pending": core.pending_total,
+            "zenoh_received": s.zenoh_received,
             "backpressure_s": core.stats_proto().backpressure_seconds,
             "zenoh_dropped": sum(s.zenoh_dropped.values()),
             "grpc_rejected": s.grpc_rejected,
@@ -453,6 +454,8 @@ def run_soak(args) -> dict:
             if t_load_end is not None:
                 state, _ = read()
                 done = state["pending"] == 0 and state["applied"] >= state["accepted"]
+                # every published sample taken (not in Zenoh's channel or links any more)
+                done &= not n_zenoh or state["zenoh_received"] >= zres["published"]
                 if done or time.monotonic() > drain_deadline:
                     break
         drained_at = time.monotonic() - t0
