@@ -74,6 +74,9 @@ LINGER_SLICE_S = 0.001  # how often a lingering step loop looks at the ready dev
 IDLE_COMPACT_S = 10.0
 """A device not stepped for this long gets a filter state of its own arrays (see
 :meth:`MappingCore._compact_idle`); the step loop looks for such devices this often."""
+COMPACT_SLICE_DEVICES = 16
+"""Idle devices compacted per quiesced job: a device's history copy takes ~10-20 ms, so
+900 UEs going idle at once held the filter for tens of seconds in one job."""
 
 
 class ServiceError(Exception):
@@ -852,13 +855,19 @@ class MappingCore:
         device stepped in it (copying them per device would cost each step ~17 copies per
         device). An active device's next step replaces the first three, and its history rows
         age out with those of the devices stepped with it; an idle device would keep its last
-        step's arrays, and its history's, of every device alive."""
+        step's arrays, and its history's, of every device alive.
+
+        At most COMPACT_SLICE_DEVICES devices per call; when more wait, the step loop calls
+        again after its next step, so steps go on between the slices."""
         now = time.monotonic()
         self._next_compact = now + IDLE_COMPACT_S
         compacted = 0
         for device in list(self.devices.values()):
             if now - device.stepped_at < IDLE_COMPACT_S:
                 continue
+            if compacted == COMPACT_SLICE_DEVICES:
+                self._next_compact = now  # more to do: the next slice after the next step
+                break
             mixture, snapshot = device.filter.mixture, device.snapshot.compacted()
             views = mixture.weights.base is not None
             if views:

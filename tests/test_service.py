@@ -886,6 +886,33 @@ def test_the_step_loop_compacts_idle_devices(scans, monkeypatch):
     asyncio.run(main())
 
 
+def test_idle_compaction_runs_in_slices(scans, monkeypatch):
+    """Many devices going idle at once are compacted COMPACT_SLICE_DEVICES per call, so the
+    step loop steps between the slices; every one ends with arrays of its own."""
+    from radarmap.service import core as service_core
+    from radarmap.service.core import MappingCore
+    from radarmap.service.validation import validate_batch
+
+    monkeypatch.setattr(service_core, "COMPACT_SLICE_DEVICES", 2)
+    core = MappingCore(ServiceConfig(backend="vectorized"), None)
+    names = [f"idle-{k}" for k in range(5)]
+    for seq in (1, 2):
+        for name in names:
+            s = scans[seq]
+            core.accept(validate_batch(make_batch(name, seq, s.ue_xy, s.detections)))
+        core._apply(core._take())
+    for name in names:
+        core.devices[name].stepped_at -= 2 * service_core.IDLE_COMPACT_S
+    counts = []
+    while True:
+        counts.append(core._compact_idle())
+        if core._next_compact > time.monotonic():
+            break
+    assert counts == [2, 2, 1]
+    assert all(core.devices[n].filter.mixture.weights.base is None for n in names)
+    assert core._compact_idle() == 0
+
+
 def test_parallel_step_chunks_equal_stepping_each_device_alone(scans):
     """A step of 80 devices runs in chunks on two threads (MIN_CHUNK_DEVICES = 32); every
     device's filter, online map and history equal those of the device stepped on its own."""
