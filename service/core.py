@@ -74,9 +74,12 @@ LINGER_SLICE_S = 0.001  # how often a lingering step loop looks at the ready dev
 IDLE_COMPACT_S = 10.0
 """A device not stepped for this long gets a filter state of its own arrays (see
 :meth:`MappingCore._compact_idle`); the step loop looks for such devices this often."""
-COMPACT_SLICE_DEVICES = 16
-"""Idle devices compacted per quiesced job: a device's history copy takes ~10-20 ms, so
-900 UEs going idle at once held the filter for tens of seconds in one job."""
+COMPACT_SLICE_DEVICES = 4
+"""Idle devices compacted per quiesced job: a device's history copy takes ~20 ms, so 900 UEs
+going idle at once held the filter for ~40 s in one job (session 18's soak)."""
+COMPACT_SLICE_GAP_S = 0.25
+"""Between two slices of idle compaction: the filter keeps at least ~75 % of the record
+thread while a fleet's worth of idle devices is compacted."""
 
 
 class ServiceError(Exception):
@@ -858,7 +861,7 @@ class MappingCore:
         step's arrays, and its history's, of every device alive.
 
         At most COMPACT_SLICE_DEVICES devices per call; when more wait, the step loop calls
-        again after its next step, so steps go on between the slices."""
+        again COMPACT_SLICE_GAP_S later, so steps go on between the slices."""
         now = time.monotonic()
         self._next_compact = now + IDLE_COMPACT_S
         compacted = 0
@@ -866,7 +869,7 @@ class MappingCore:
             if now - device.stepped_at < IDLE_COMPACT_S:
                 continue
             if compacted == COMPACT_SLICE_DEVICES:
-                self._next_compact = now  # more to do: the next slice after the next step
+                self._next_compact = now + COMPACT_SLICE_GAP_S  # more to do: the next slice
                 break
             mixture, snapshot = device.filter.mixture, device.snapshot.compacted()
             views = mixture.weights.base is not None

@@ -887,8 +887,9 @@ def test_the_step_loop_compacts_idle_devices(scans, monkeypatch):
 
 
 def test_idle_compaction_runs_in_slices(scans, monkeypatch):
-    """Many devices going idle at once are compacted COMPACT_SLICE_DEVICES per call, so the
-    step loop steps between the slices; every one ends with arrays of its own."""
+    """Many devices going idle at once are compacted COMPACT_SLICE_DEVICES per call, the next
+    slice COMPACT_SLICE_GAP_S later, so the step loop steps between the slices; every one ends
+    with arrays of its own."""
     from radarmap.service import core as service_core
     from radarmap.service.core import MappingCore
     from radarmap.service.validation import validate_batch
@@ -903,14 +904,13 @@ def test_idle_compaction_runs_in_slices(scans, monkeypatch):
         core._apply(core._take())
     for name in names:
         core.devices[name].stepped_at -= 2 * service_core.IDLE_COMPACT_S
-    counts = []
-    while True:
+    counts = [core._compact_idle()]
+    assert core._next_compact <= time.monotonic() + service_core.COMPACT_SLICE_GAP_S
+    while counts[-1]:
         counts.append(core._compact_idle())
-        if core._next_compact > time.monotonic():
-            break
-    assert counts == [2, 2, 1]
+    assert counts == [2, 2, 1, 0]
+    assert core._next_compact > time.monotonic() + service_core.COMPACT_SLICE_GAP_S
     assert all(core.devices[n].filter.mixture.weights.base is None for n in names)
-    assert core._compact_idle() == 0
 
 
 def test_parallel_step_chunks_equal_stepping_each_device_alone(scans):
