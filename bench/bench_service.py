@@ -125,6 +125,26 @@ def _timestamped(prefix: bytes, seq: int, now_ns: int) -> bytes:
     return prefix + b"\x10" + varint(seq) + len_field(0x1A, timestamp(now_ns))
 
 
+def _wait_applied(session, device_ids: list[str], last_seq: int, timeout_s: float) -> None:
+    """Before a generator closes its Zenoh session: wait until the services' online maps show
+    every one of its UEs' last batch applied (or ``timeout_s``). ``put`` returns once a sample
+    is queued, and closing the session drops what is still queued, which the services'
+    back-pressure can keep there for seconds (a fixed 1-s wait lost the last 720 samples of a
+    back-pressured soak)."""
+    from radarmap_client.v1 import types_pb2
+
+    waiting = set(device_ids)
+    deadline = time.monotonic() + timeout_s
+    while waiting and time.monotonic() < deadline:
+        for reply in session.get("radarmap/v1/ue/*/map?view=online", timeout=10.0):
+            if reply.ok is not None:
+                done = types_pb2.DeviceMap.FromString(reply.ok.payload.to_bytes())
+                if done.last_seq >= last_seq:
+                    waiting.discard(done.device_id)
+        if waiting:
+            time.sleep(0.5)
+
+
 def _zenoh_load(
     endpoints, devices, rate, detections, duration, burst, queue, part=(0, 1), partitions=1
 ) -> None:
@@ -180,7 +200,7 @@ def _zenoh_load(
         c += 1
     wall = time.monotonic() - t0
     cpu = time.process_time() - cpu0
-    time.sleep(1.0)  # BLOCK never drops, but closing the session may: let the queues drain
+    _wait_applied(session, [ue.device_id for ue in fleet], round(duration * rate), 300.0)
     for pub in pubs:
         pub.undeclare()
     session.close()
