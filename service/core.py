@@ -522,6 +522,12 @@ class MappingCore:
         :meth:`wait_for_room`; the Zenoh rx threads wait on :attr:`room_open`."""
         return self._full_since is not None
 
+    @property
+    def backpressure_seconds(self) -> float:
+        """Seconds ingestion has been paused so far, the current pause included."""
+        ongoing = 0.0 if self._full_since is None else time.monotonic() - self._full_since
+        return self.stats.backpressure_seconds + ongoing
+
     async def wait_for_room(self) -> None:
         """Loop thread: return once ingestion is not paused (at once when it is not). gRPC
         pushes and streams wait here before :meth:`accept`, so an overloaded service slows its
@@ -960,8 +966,7 @@ class MappingCore:
             pending_batches=self._pending_total,
             backend=self.config.backend,
             zenoh_maps_published=s.maps_published,
-            backpressure_seconds=s.backpressure_seconds
-            + (0.0 if self._full_since is None else time.monotonic() - self._full_since),
+            backpressure_seconds=self.backpressure_seconds,
         )
         out.zenoh_dropped_by_reason.update(s.zenoh_dropped)
         return out
