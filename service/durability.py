@@ -940,7 +940,7 @@ class StateStore:
             shard.queued, shard.queued_records = [], []
         if not frames:
             return
-        data = frames[0] if len(frames) == 1 else b"".join(frames)
+        data = b"".join(frames)  # one frame: joined is the frame itself, no copy
         segment = shard.segments[-1]
         try:
             view = memoryview(data)
