@@ -182,6 +182,7 @@ class Device:
         self.filter = FilterState()
         # LandmarkRow tuples, not LandmarkEstimates: the garbage collector skips them
         self.history: deque[LandmarkRow] = deque(maxlen=history_steps)
+        self.view_rows = 0  # the history's newest rows that are views of a step's table
         self.online = OnlineMap(config)
         self.lock = threading.Lock()
         self.snapshot = MapSnapshot()
@@ -219,17 +220,23 @@ class Device:
         )
         with self.lock:
             self.history.append(kept)
+            self.view_rows += 1
             self.snapshot = snap
 
     def compact_history(self) -> bool:
-        """Give the history rows arrays of their own (a step records them as views of its
-        table of every device stepped with it); whether they were views."""
-        if not self.history or self.history[-1][2].base is None:  # rows are compacted in order
+        """Give the history rows recorded since the last compaction arrays of their own (a
+        step records them as views of its table of every device stepped with it); whether
+        there were any. The older rows have theirs already: a device that steps again after
+        a compaction costs the next one only its new rows."""
+        n = min(self.view_rows, len(self.history))
+        if n == 0:
             return False
-        rows = [(row[0], *(a.copy() for a in row[1:])) for row in self.history]
+        rows = [(row[0], *(a.copy() for a in row[1:])) for row in list(self.history)[-n:]]
         with self.lock:
-            self.history.clear()
+            for _ in range(n):
+                self.history.pop()
             self.history.extend(rows)
+            self.view_rows = 0
         return True
 
     # -- any thread ----------------------------------------------------------------------

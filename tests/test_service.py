@@ -843,6 +843,19 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
         assert [b() is None for b in bases[0]] == [True] * 5  # nothing holds the step's arrays
         assert [b() is None for b in history_bases] == [True] * len(history_bases)  # nor earlier
         assert rows_of(devices) == history
+
+        # a compacted device steps again: the next compaction copies only its new row
+        compacted = [id(row[4]) for row in idle[0].history]
+        s = scans[0]
+        vb = validate_batch(make_batch(idle[0].device_id, 7, s.ue_xy, s.detections))
+        core._apply([(idle[0], vb, None)])
+        assert idle[0].view_rows == 1 and idle[0].history[-1][4].base is not None
+        new_row = [np.asarray(a).tolist() for a in idle[0].history[-1]]
+        idle[0].stepped_at = now - service_core.IDLE_COMPACT_S
+        assert core._compact_idle() == 1 and idle[0].view_rows == 0
+        assert [id(row[4]) for row in idle[0].history][:6] == compacted
+        assert all(row[4].base is None for row in idle[0].history)
+        assert rows_of(idle[:1])[0] == history[0] + [new_row]
     finally:
         core._executor.shutdown()
         core._chunk_pool.shutdown()
