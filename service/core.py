@@ -780,10 +780,15 @@ class MappingCore:
         """Before a step: wait up to ``batch_linger_ms`` (in slices of LINGER_SLICE_S) while
         fewer than ``batch_min_devices`` devices are ready. A step has a fixed cost (~1-2 ms of
         launches and bookkeeping), so a step of a few devices costs several times more per
-        device than one of 64; starting at the threshold keeps a loaded service from waiting."""
+        device than one of 64; starting at the threshold keeps a loaded service from waiting.
+
+        No linger while ``batch_min_devices`` batches or more wait: then the ready devices
+        have a backlog, which a step can only work off one batch per device at a time, and
+        waiting for more devices would only slow that (100 backlogged gRPC UEs: bench/RESULTS.md,
+        session 19)."""
         deadline = time.monotonic() + self.config.batch_linger_ms / 1000.0
         minimum = self.config.batch_min_devices
-        while not self._closing and len(self._ready) < minimum:
+        while not self._closing and len(self._ready) < minimum and self._pending_total < minimum:
             left = deadline - time.monotonic()
             if left <= 0:
                 return

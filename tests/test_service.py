@@ -861,6 +861,40 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
         core._chunk_pool.shutdown()
 
 
+def test_a_backlog_steps_without_lingering(scans):
+    """The step loop lingers for more devices only while fewer than batch_min_devices batches
+    wait: a lone batch waits out the linger (here a minute, cut short by the drain), while
+    one device's backlog of 100 batches (a UE uploading after an outage) is stepped at once,
+    one batch per step, down to the last batch below the threshold."""
+    import asyncio
+
+    from radarmap.service.core import MappingCore
+    from radarmap.service.validation import validate_batch
+
+    core = MappingCore(
+        ServiceConfig(backend="vectorized", batch_linger_ms=60_000, batch_min_devices=64), None
+    )
+
+    def batch(device_id: str, seq: int):
+        s = scans[seq % len(scans)]
+        return validate_batch(make_batch(device_id, seq, s.ue_xy, s.detections))
+
+    async def main() -> None:
+        core.start()
+        lone = core.accept(batch("lone", 1), want_future=True).future
+        await asyncio.sleep(0.3)
+        assert not lone.done()  # lingering: one batch waits, fewer than 64
+        backlog = [core.accept(batch("ue", seq), want_future=True).future for seq in range(1, 101)]
+        done, _ = await asyncio.wait(backlog[:37], timeout=30)
+        assert len(done) == 37  # stepped while 64 or more waited
+        assert core.devices["ue"].filter.steps >= 37
+        await core.drain_and_stop()  # the drain ends the linger: everything is applied
+        assert lone.result() is True and all(f.result() is True for f in backlog)
+        assert core.devices["ue"].filter.steps == 100
+
+    asyncio.run(main())
+
+
 def test_the_step_loop_compacts_idle_devices(scans, monkeypatch):
     """The running step loop compacts a device that stopped sending (through quiesced, while
     another device keeps stepping) and the device's map is unchanged by it."""
