@@ -6,7 +6,7 @@ A device keeps its last ``history_steps`` (default 2 000) per-step landmark rows
 (post-processed) map. CPython's cyclic collector walks every tracked object in a full
 collection, with the GIL held: every thread of the service stops for that long. This builds
 N devices x H history rows in both forms the service could keep, a ``collections.deque`` per
-device of :data:`radarmap.mapping.LandmarkRow` tuples (what ``Device.history`` keeps; the
+device of :data:`radarmap.mapping.HistoryRef` tuples (what ``Device.history`` keeps; the
 collector untracks a tuple of ints and arrays) or of ``LandmarkEstimates`` instances (always
 tracked), and times ``gc.collect()`` (median of 3) with each alive. The rows are those of one
 real extraction (the bench fleet's first step), shared: their arrays are not tracked either
@@ -27,7 +27,7 @@ from benchlib import use_source_tree
 use_source_tree()
 from bench_step_worker import BenchFleet  # noqa: E402
 
-from radarmap.mapping import LandmarkEstimates  # noqa: E402
+from radarmap.mapping import LandmarkEstimates, refs_to_rows  # noqa: E402
 
 
 def full_collection_ms(repeats: int = 3) -> float:
@@ -48,12 +48,13 @@ def main() -> None:
     try:
         for k in range(30):  # mixtures of steady size, so the rows are typical
             bench.core._apply(bench.batches(k))
-        row = bench.devices[0].history[-1]
+        ref = bench.devices[0].history[-1]
     finally:
         bench.close()
     baseline = full_collection_ms()
     out = {"devices": args.devices, "history_rows": args.history, "baseline_ms": baseline}
-    for name, make in (("tuples", lambda: row), ("dataclasses", lambda: LandmarkEstimates(*row))):
+    row = refs_to_rows([ref])[0]
+    for name, make in (("tuples", lambda: ref), ("dataclasses", lambda: LandmarkEstimates(*row))):
         histories = [
             deque((make() for _ in range(args.history)), maxlen=args.history)
             for _ in range(args.devices)

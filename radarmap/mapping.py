@@ -83,6 +83,24 @@ untracks a tuple of arrays and ints, while each dataclass instance stays tracked
 history of 1 000 devices x 2 000 steps as instances would add ~0.2 s to every full
 collection (a pause of the whole process)."""
 
+HistoryRef = tuple[
+    int, int, int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray
+]
+"""One UE's rows of a :class:`LandmarkTable`, by reference: ``(step, ue, lo, hi, ue_xy,
+birth_ids, types, xy, covs, weights)``, the arrays being the table's whole columns, UE
+``ue``'s rows ``lo:hi`` of them (:meth:`LandmarkTable.history_refs`; ``ref[0]`` is the step).
+What a long-running service keeps per step and device: unlike a :data:`LandmarkRow`, it
+makes no array of its own (a row's six views took ~0.8 KB, more than half of what a typical
+row holds), and the garbage collector untracks it too. :func:`refs_to_rows` gives the rows."""
+
+
+def refs_to_rows(refs: Sequence[HistoryRef]) -> list[LandmarkRow]:
+    """The :data:`LandmarkRow` of each ref (views of its table)."""
+    return [
+        (k, ue_xy[b], ids[lo:hi], types[lo:hi], xy[lo:hi], covs[lo:hi], weights[lo:hi])
+        for k, b, lo, hi, ue_xy, ids, types, xy, covs, weights in refs
+    ]
+
 
 @dataclass(frozen=True)
 class LandmarkTable:
@@ -123,6 +141,30 @@ class LandmarkTable:
             covs=np.concatenate([e.covs.reshape(-1, 2, 2) for e in ests] + [np.zeros((0, 2, 2))]),
             weights=np.concatenate([e.weights for e in ests] + [np.zeros(0)]),
         )
+
+    @classmethod
+    def from_refs(cls, refs: Sequence[HistoryRef]) -> "LandmarkTable":
+        """The rows the refs name, copied into one table of their own (UE k: ``refs[k]``)."""
+        counts = np.fromiter((r[3] - r[2] for r in refs), np.int64, len(refs))
+        return cls(
+            steps=np.fromiter((r[0] for r in refs), np.int64, len(refs)),
+            ue_xy=np.array([r[4][r[1]] for r in refs], np.float64).reshape(-1, 2),
+            owner=np.repeat(np.arange(len(refs)), counts),
+            birth_ids=np.concatenate([r[5][r[2] : r[3]] for r in refs] + [np.zeros(0, np.int64)]),
+            types=np.concatenate([r[6][r[2] : r[3]] for r in refs] + [np.zeros(0, np.int8)]),
+            xy=np.concatenate([r[7][r[2] : r[3]] for r in refs] + [np.zeros((0, 2))]),
+            covs=np.concatenate([r[8][r[2] : r[3]] for r in refs] + [np.zeros((0, 2, 2))]),
+            weights=np.concatenate([r[9][r[2] : r[3]] for r in refs] + [np.zeros(0)]),
+        )
+
+    def history_refs(self) -> list[HistoryRef]:
+        """One :data:`HistoryRef` per UE: references to this table's columns (each keeps the
+        whole table alive), no array made per UE."""
+        bounds = self.bounds.tolist()  # Python ints
+        ue_xy = self.ue_xy.copy()  # (B, 2): as in split_rows, not the caller's array
+        columns = (ue_xy, self.birth_ids, self.types, self.xy, self.covs, self.weights)
+        steps = zip(self.steps.tolist(), bounds[:-1], bounds[1:], strict=True)
+        return [(k, b, lo, hi, *columns) for b, (k, lo, hi) in enumerate(steps)]
 
     def select(self, rows: np.ndarray) -> "LandmarkTable":
         """The table of ``rows`` (a boolean mask, or indices whose owners do not decrease)."""

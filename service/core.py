@@ -52,11 +52,14 @@ from radarmap.filter import (
 from radarmap.filter.config import preset_config
 from radarmap.landmark import LandmarkType
 from radarmap.mapping import (
+    HistoryRef,
     LandmarkEstimates,
     LandmarkRow,
+    LandmarkTable,
     OnlineMap,
     extract_landmark_table_flat,
     postprocess,
+    refs_to_rows,
 )
 from radarmap.service.config import ServiceConfig
 from radarmap.service.partition import DevicePartition
@@ -180,9 +183,9 @@ class Device:
         self.auto_created = auto
         self.created_ns = time.time_ns()
         self.filter = FilterState()
-        # LandmarkRow tuples, not LandmarkEstimates: the garbage collector skips them
-        self.history: deque[LandmarkRow] = deque(maxlen=history_steps)
-        self.view_rows = 0  # the history's newest rows that are views of a step's table
+        # HistoryRef tuples, not LandmarkEstimates: the garbage collector skips them
+        self.history: deque[HistoryRef] = deque(maxlen=history_steps)
+        self.view_rows = 0  # the history's newest rows, which refer to a step's table
         self.online = OnlineMap(config)
         self.lock = threading.Lock()
         self.snapshot = MapSnapshot()
@@ -201,7 +204,7 @@ class Device:
         self._full_cache: tuple[int, types_pb2.DeviceMap] | None = None
 
     # -- worker thread -------------------------------------------------------------------
-    def record(self, kept: LandmarkRow, shown: LandmarkRow, batch: ValidBatch, now_ns: int) -> None:
+    def record(self, kept: HistoryRef, shown: LandmarkRow, batch: ValidBatch, now_ns: int) -> None:
         """Fold one step's landmarks into the history (``kept``: the rows of births present at
         this step, the only ones the post-processing reads; about half of all rows under
         clutter) and the snapshot (``shown``: the rows the online map shows)."""
@@ -224,14 +227,14 @@ class Device:
             self.snapshot = snap
 
     def compact_history(self) -> bool:
-        """Give the history rows recorded since the last compaction arrays of their own (a
-        step records them as views of its table of every device stepped with it); whether
-        there were any. The older rows have theirs already: a device that steps again after
-        a compaction costs the next one only its new rows."""
+        """Copy the history rows recorded since the last compaction into one table of the
+        device's own (a step records them as references to its table of every device stepped
+        with it); whether there were any. The older rows are in such tables already: a device
+        that steps again after a compaction costs the next one only its new rows."""
         n = min(self.view_rows, len(self.history))
         if n == 0:
             return False
-        rows = [(row[0], *(a.copy() for a in row[1:])) for row in list(self.history)[-n:]]
+        rows = LandmarkTable.from_refs(list(self.history)[-n:]).history_refs()
         with self.lock:
             for _ in range(n):
                 self.history.pop()
@@ -245,7 +248,8 @@ class Device:
         full = view != types_pb2.MAP_VIEW_ONLINE
         with self.lock:
             snap = self.snapshot
-            history = [LandmarkEstimates(*row) for row in self.history] if full else []
+            refs = list(self.history) if full else []
+        history = [LandmarkEstimates(*row) for row in refs_to_rows(refs)]
         if full and self._full_cache is not None and self._full_cache[0] == snap.steps:
             return self._full_cache[1]
         out = snapshot_proto(self.device_id, snap)
@@ -300,14 +304,14 @@ def record_steps(
     """Fold one stepper call's result (device b is UE b of it; one config) into the devices'
     histories, online maps and snapshots: the landmarks of all devices are extracted from the
     flat posterior, their online maps updated and the rows to keep and to show selected as
-    one table, which is split per device once."""
+    one table, which is split per device once (the history: a reference per device)."""
     table = extract_landmark_table_flat(
         result.steps, result.ue_xy, result.posterior, np.diff(result.posterior_bounds)
     )
     present, shown = OnlineMap.update_table([d.online for d, _ in items], table)
-    # views, like the snapshot's: copying each device's rows cost more than the rest of the
+    # references and views: copying each device's rows cost more than the rest of the
     # record stage's per-device work; an idle device gets copies (MappingCore._compact_idle)
-    kept = table.select(present).split_rows(copy=False)
+    kept = table.select(present).history_refs()
     views = table.select(shown).split_rows(copy=False)  # replaced at the device's next step
     updated = []
     for (device, batch), k, v in zip(items, kept, views, strict=True):

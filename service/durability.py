@@ -99,7 +99,7 @@ import numpy as np
 from google.protobuf.message import DecodeError
 
 from radarmap.filter import FilterState, GaussianMixture, PhdConfig
-from radarmap.mapping import LandmarkRow, OnlineMap
+from radarmap.mapping import HistoryRef, LandmarkTable, OnlineMap
 from radarmap.service.core import MapSnapshot
 from radarmap_client.v1 import types_pb2
 
@@ -175,7 +175,7 @@ class DeviceSnapshot:
     config: PhdConfig
     last_seq: int
     filter: FilterState
-    history: list[LandmarkRow]  # row[0]: the step
+    history: list[HistoryRef]  # ref[0]: the step
     online: OnlineMap
     map: MapSnapshot
     recent_seqs: list[int] = field(default_factory=list)
@@ -242,42 +242,34 @@ def restore_device(device: Any, snap: DeviceSnapshot) -> None:
     device.rejected = snap.rejected
 
 
-def _concat(parts: list[np.ndarray], empty_shape: tuple[int, ...], dtype: Any) -> np.ndarray:
-    return np.concatenate(parts) if parts else np.zeros(empty_shape, dtype=dtype)
-
-
-def _history_arrays(h: list[LandmarkRow]) -> dict[str, np.ndarray]:
-    steps, ue, ids, types, xy, covs, weights = zip(*h, strict=True) if h else ((),) * 7
+def _history_arrays(h: list[HistoryRef]) -> dict[str, np.ndarray]:
+    table = LandmarkTable.from_refs(h)
     return {
-        "h_step": np.array(steps, dtype=np.int64),
-        "h_ue": np.array(ue, dtype=np.float64).reshape(-1, 2),
-        "h_count": np.array([len(b) for b in ids], dtype=np.int64),
-        "h_birth": _concat(list(ids), (0,), np.int64),
-        "h_types": _concat(list(types), (0,), np.int8),
-        "h_xy": _concat(list(xy), (0, 2), np.float64),
-        "h_covs": _concat(list(covs), (0, 2, 2), np.float64),
-        "h_weights": _concat(list(weights), (0,), np.float64),
+        "h_step": table.steps,
+        "h_ue": table.ue_xy,
+        "h_count": np.bincount(table.owner, minlength=len(h)).astype(np.int64),
+        "h_birth": table.birth_ids,
+        "h_types": table.types,
+        "h_xy": table.xy,
+        "h_covs": table.covs,
+        "h_weights": table.weights,
     }
 
 
-def _history_from_arrays(a: dict[str, np.ndarray]) -> list[LandmarkRow]:
-    history = []
-    counts = a["h_count"].tolist()
-    ends = np.cumsum(a["h_count"]).tolist()
-    for k, (step, end) in enumerate(zip(a["h_step"].tolist(), ends, strict=True)):
-        lo = end - counts[k]
-        history.append(
-            (
-                step,
-                a["h_ue"][k],
-                a["h_birth"][lo:end],
-                a["h_types"][lo:end],
-                a["h_xy"][lo:end],
-                a["h_covs"][lo:end],
-                a["h_weights"][lo:end],
-            )
-        )
-    return history
+def _history_from_arrays(a: dict[str, np.ndarray]) -> list[HistoryRef]:
+    """References to the read arrays themselves (no copy, no array per row)."""
+    steps = a["h_step"]
+    table = LandmarkTable(
+        steps=steps,
+        ue_xy=a["h_ue"].reshape(-1, 2),
+        owner=np.repeat(np.arange(len(steps)), a["h_count"]),
+        birth_ids=a["h_birth"],
+        types=a["h_types"],
+        xy=a["h_xy"].reshape(-1, 2),
+        covs=a["h_covs"].reshape(-1, 2, 2),
+        weights=a["h_weights"],
+    )
+    return table.history_refs()
 
 
 def _pack_arrays(arrays: dict[str, np.ndarray]) -> bytes:
@@ -339,12 +331,12 @@ def _unframed(magic: bytes, data: bytes, what: str) -> dict[str, np.ndarray]:
     return _unpack_arrays(body, what)
 
 
-def encode_history(history: list[LandmarkRow]) -> bytes:
+def encode_history(history: list[HistoryRef]) -> bytes:
     """A history chunk file's bytes: magic, CRC32, the rows' arrays (:func:`_pack_arrays`)."""
     return _framed(HISTORY_MAGIC, _history_arrays(history))
 
 
-def decode_history(data: bytes) -> list[LandmarkRow]:
+def decode_history(data: bytes) -> list[HistoryRef]:
     """The rows of :func:`encode_history`; ValueError when the bytes are not a chunk."""
     return _history_from_arrays(_unframed(HISTORY_MAGIC, data, "history chunk"))
 
@@ -576,7 +568,7 @@ def _attach_history(folder: str, snap: DeviceSnapshot, problems: list[str]) -> N
     if snap.history_span is None:
         return
     first, last = snap.history_span
-    rows: list[LandmarkRow] = []
+    rows: list[HistoryRef] = []
     readable = []
     for name, lo, hi in snap.history_chunks:
         path = os.path.join(folder, name)
@@ -1131,7 +1123,7 @@ class StateStore:
         ``MAX_HISTORY_CHUNKS``, of the whole history); the chunks the snapshot names."""
         if not snap.history:
             return []
-        first = snap.history[0][0]  # LandmarkRow: row[0] is the step
+        first = snap.history[0][0]  # HistoryRef: ref[0] is the step
         kept = [c for c in on_disk if c[2] >= first]
         newest = on_disk[-1][2] if on_disk else None
         rows = [r for r in snap.history if newest is None or r[0] > newest]

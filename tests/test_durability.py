@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from radarmap.filter import NumpyBatchStepper, PhdConfig, step_batch
+from radarmap.mapping import refs_to_rows
 from radarmap.measurement import SingleBounceModel, simulate_scans
 from radarmap.scenario import load_scenario
 from radarmap.service import durability
@@ -212,8 +213,9 @@ def assert_same_device(a: Device, b: Device) -> None:
         assert x.dtype == y.dtype, name
         np.testing.assert_array_equal(x, y, err_msg=name)
     assert len(a.history) == len(b.history)
-    for ra, rb in zip(a.history, b.history, strict=True):  # LandmarkRow tuples
-        assert type(ra) is type(rb) is tuple and ra[0] == rb[0]
+    assert all(type(r) is tuple for r in (*a.history, *b.history))  # HistoryRef tuples
+    for ra, rb in zip(refs_to_rows(a.history), refs_to_rows(b.history), strict=True):
+        assert ra[0] == rb[0]
         for name, x, y in zip(("ue_xy", "birth_ids", "types", "xy", "covs", "weights"), ra[1:],
                               rb[1:], strict=True):  # fmt: skip
             assert x.dtype == y.dtype, name

@@ -21,7 +21,7 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from loopback import free_port, wait_for
 
 from radarmap.filter import PhdConfig
-from radarmap.mapping import LandmarkEstimates, OnlineMap, postprocess
+from radarmap.mapping import LandmarkEstimates, OnlineMap, postprocess, refs_to_rows
 from radarmap.measurement import SingleBounceModel, simulate_scans
 from radarmap.scenario import load_scenario
 from radarmap.service.config import ServiceConfig
@@ -773,10 +773,10 @@ def test_batched_backends_give_the_numpy_map(scans, backend):
 
 @pytest.mark.parametrize("backend", ["vectorized", "warp"])
 def test_idle_devices_get_filter_states_of_their_own(scans, backend):
-    """A step leaves every device's filter state, online map, snapshot and history row as
-    views of the step's arrays; once a device has been idle for IDLE_COMPACT_S, _compact_idle
-    gives it copies (same values), so that an idle device does not keep the arrays of the
-    other devices of its steps alive."""
+    """A step leaves every device's filter state, online map and snapshot as views of the
+    step's arrays, and its history row as a reference to the step's table; once a device has
+    been idle for IDLE_COMPACT_S, _compact_idle gives it copies (same values), so that an
+    idle device does not keep the arrays of the other devices of its steps alive."""
     import gc
     import weakref
 
@@ -799,10 +799,12 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
             core._apply(work)
         idle, active = devices[:2], devices[2]
 
-        def arrays(d):
+        def arrays(d):  # views of the step's arrays
             snap = d.snapshot
-            row = d.history[-1]
-            return [d.filter.mixture.weights, d.online._counters, snap.xy, snap.birth_ids, row[4]]
+            return [d.filter.mixture.weights, d.online._counters, snap.xy, snap.birth_ids]
+
+        def column(d):  # the xy column of the table the newest history row refers to
+            return d.history[-1][7]
 
         def same_values(devices, mixtures, values):  # a function: its loop variables die
             for d, ref, vals in zip(devices, mixtures, values, strict=True):
@@ -813,7 +815,9 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
                 for a, v in zip(arrays(d), vals, strict=True):
                     np.testing.assert_array_equal(a, v)
 
-        bases = [[weakref.ref(a.base) for a in arrays(d)] for d in devices]
+        bases = [
+            [weakref.ref(a.base) for a in arrays(d)] + [weakref.ref(column(d))] for d in devices
+        ]
         # one base per kind of array, the step's (no assert may hold one: they must die)
         shared = [len({id(b[kind]()) for b in bases}) == 1 for kind in range(5)]
         assert shared == [True] * 5 and all(b() is not None for b in bases[0])
@@ -822,11 +826,14 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
         values = [[a.copy() for a in arrays(d)] for d in devices]
 
         def rows_of(devices):  # every history row's values, as plain lists
-            return [[[np.asarray(a).tolist() for a in row] for row in d.history] for d in devices]
+            return [
+                [[np.asarray(a).tolist() for a in row] for row in refs_to_rows(d.history)]
+                for d in devices
+            ]
 
         history = rows_of(devices)
-        history_bases = [weakref.ref(row[2].base) for d in devices for row in d.history]
-        assert len(history_bases) == 3 * 6
+        history_tables = [weakref.ref(ref[7]) for d in devices for ref in d.history]
+        assert len(history_tables) == 3 * 6
         now = service_core.time.monotonic()
         for d in idle:
             d.stepped_at = now - service_core.IDLE_COMPACT_S
@@ -836,25 +843,27 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
         assert core._next_compact > now
         same_values(devices, before, values)
         assert all(a.base is None for d in idle for a in arrays(d))
+        # the history: one table of the device's own for all its rows
+        assert all(len({id(ref[7]) for ref in d.history}) == 1 for d in idle)
+        assert all(column(d) is not column(active) for d in idle)
         assert all(a.base is not None for a in arrays(active))
         active.stepped_at = now - service_core.IDLE_COMPACT_S
         assert core._compact_idle() == 1
         gc.collect()
         assert [b() is None for b in bases[0]] == [True] * 5  # nothing holds the step's arrays
-        assert [b() is None for b in history_bases] == [True] * len(history_bases)  # nor earlier
+        assert [b() is None for b in history_tables] == [True] * 18  # nor earlier steps'
         assert rows_of(devices) == history
 
         # a compacted device steps again: the next compaction copies only its new row
-        compacted = [id(row[4]) for row in idle[0].history]
+        own = idle[0].history[0][7]
         s = scans[0]
         vb = validate_batch(make_batch(idle[0].device_id, 7, s.ue_xy, s.detections))
         core._apply([(idle[0], vb, None)])
-        assert idle[0].view_rows == 1 and idle[0].history[-1][4].base is not None
-        new_row = [np.asarray(a).tolist() for a in idle[0].history[-1]]
+        assert idle[0].view_rows == 1 and column(idle[0]) is not own
+        new_row = rows_of(idle[:1])[0][-1]
         idle[0].stepped_at = now - service_core.IDLE_COMPACT_S
         assert core._compact_idle() == 1 and idle[0].view_rows == 0
-        assert [id(row[4]) for row in idle[0].history][:6] == compacted
-        assert all(row[4].base is None for row in idle[0].history)
+        assert [ref[7] is own for ref in idle[0].history] == [True] * 6 + [False]
         assert rows_of(idle[:1])[0] == history[0] + [new_row]
     finally:
         core._executor.shutdown()
@@ -1004,7 +1013,7 @@ def test_parallel_step_chunks_equal_stepping_each_device_alone(scans):
         assert sc.birth_ids.tolist() == sa.birth_ids.tolist()
         assert sc.types.tolist() == sa.types.tolist()
         np.testing.assert_allclose(sc.xy, sa.xy, rtol=1e-9, atol=1e-12)
-        for rc, ra in zip(dc.history, da.history, strict=True):
+        for rc, ra in zip(refs_to_rows(dc.history), refs_to_rows(da.history), strict=True):
             ec, ea = LandmarkEstimates(*rc), LandmarkEstimates(*ra)
             assert ec.birth_ids.tolist() == ea.birth_ids.tolist()
             np.testing.assert_allclose(ec.weights, ea.weights, rtol=1e-9)
