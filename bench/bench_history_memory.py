@@ -1,5 +1,5 @@
-"""What a device's landmark history costs in memory once full, and what compacting an idle
-device's history costs in time.
+"""What a device's landmark history costs in memory once full, and what copying an idle
+device's history into a table of its own costs in time.
 
     .venv/bin/python bench/bench_history_memory.py --devices 50 --steps 2000
 
@@ -7,8 +7,10 @@ Steps ``--devices`` bench devices (bench_service's corridor fleet, 30 detections
 the paper preset, ``--backend``) ``--steps`` times through ``MappingCore._apply``, then
 reports the memory Python allocated (``tracemalloc``, after a full collection) per device
 and per history row, with every device's state alive (filter, online map, snapshot and the
-history of up to 2 000 steps), and the time of ``Device.compact_history`` per device (the
-first compaction: every row refers to the step tables shared with the other devices).
+history of up to 2 000 steps). Then, per device, the time to copy its whole history into
+one table (``LandmarkTable.from_refs``, what ``Device.compact_history`` does once the step
+tables are mostly garbage), and how many devices ``compact_history`` copies when the whole
+fleet stops at once (none: every step table still holds every device's rows).
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from benchlib import use_source_tree
 
 use_source_tree()
 from bench_step_worker import BenchFleet  # noqa: E402
+
+from radarmap.mapping import LandmarkTable  # noqa: E402
 
 
 def main() -> None:
@@ -44,11 +48,12 @@ def main() -> None:
         held = tracemalloc.get_traced_memory()[0] - base
         tracemalloc.stop()
         rows = sum(len(d.history) for d in bench.devices)
-        compact_ms = []
+        copy_ms = []
         for device in bench.devices:
             t0 = time.perf_counter()
-            device.compact_history()
-            compact_ms.append((time.perf_counter() - t0) * 1e3)
+            LandmarkTable.from_refs(list(device.history)).history_refs()
+            copy_ms.append((time.perf_counter() - t0) * 1e3)
+        copied = sum(device.compact_history() for device in bench.devices)
     finally:
         bench.close()
     print(
@@ -61,8 +66,9 @@ def main() -> None:
                 "traced_mib": round(held / 2**20, 1),
                 "traced_kib_per_device": round(held / 1024 / args.devices, 1),
                 "traced_bytes_per_history_row": round(held / max(rows, 1)),
-                "compact_history_ms_median": round(statistics.median(compact_ms), 2),
-                "compact_history_ms_max": round(max(compact_ms), 2),
+                "history_copy_ms_median": round(statistics.median(copy_ms), 2),
+                "history_copy_ms_max": round(max(copy_ms), 2),
+                "compacted_when_all_stop": copied,
             },
             indent=2,
         )

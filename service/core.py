@@ -33,6 +33,7 @@ import contextlib
 import dataclasses
 import importlib
 import logging
+import sys
 import threading
 import time
 from collections import deque
@@ -173,6 +174,16 @@ class MapSnapshot:
         )
 
 
+def _table_in_use(ref: HistoryRef) -> bool:
+    """Whether half or more of the devices of the step table ``ref`` refers to still keep a
+    history row of it. Every such row is a HistoryRef holding the table's ``xy`` column, so
+    CPython's reference count of that column counts them; its ``ue_xy`` has one row per
+    device of the step."""
+    column = ref[7]
+    rows_kept = sys.getrefcount(column) - 2  # less this name and getrefcount's argument
+    return 2 * rows_kept >= len(ref[4])
+
+
 class Device:
     """One device: its filter, its bounded history, its queue and seq bookkeeping."""
 
@@ -228,18 +239,28 @@ class Device:
 
     def compact_history(self) -> bool:
         """Copy the history rows recorded since the last compaction into one table of the
-        device's own (a step records them as references to its table of every device stepped
-        with it); whether there were any. The older rows are in such tables already: a device
-        that steps again after a compaction costs the next one only its new rows."""
+        device's own, oldest first, as far as their step tables are mostly garbage; whether
+        any were copied. A step records each device's rows as a reference to its table of
+        every device stepped with it (:data:`HistoryRef`), which an idle device's history
+        keeps alive once the others have let their rows of it go. While most devices of a
+        table still hold theirs (e.g. many UEs that stopped at once), a copy frees nothing
+        and would only double the memory (bench/RESULTS.md, session 19). The rows copied
+        before are in tables of their own: a device that steps again costs the next
+        compaction only its new rows."""
         n = min(self.view_rows, len(self.history))
-        if n == 0:
+        if n == 0 or _table_in_use(self.history[len(self.history) - n]):
             return False
-        rows = LandmarkTable.from_refs(list(self.history)[-n:]).history_refs()
+        refs = list(self.history)[len(self.history) - n :]
+        k = 1
+        while k < n and not _table_in_use(refs[k]):
+            k += 1
+        own = LandmarkTable.from_refs(refs[:k]).history_refs()
         with self.lock:
             for _ in range(n):
                 self.history.pop()
-            self.history.extend(rows)
-            self.view_rows = 0
+            self.history.extend(own)
+            self.history.extend(refs[k:])
+            self.view_rows = n - k
         return True
 
     # -- any thread ----------------------------------------------------------------------

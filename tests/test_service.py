@@ -771,6 +771,72 @@ def test_batched_backends_give_the_numpy_map(scans, backend):
         np.testing.assert_allclose(np.array(walls[0]), np.array(walls[1]), atol=1e-9)
 
 
+def history_values(devices) -> list:
+    """Every history row's values of each device, as plain lists."""
+    return [
+        [[np.asarray(a).tolist() for a in row] for row in refs_to_rows(d.history)] for d in devices
+    ]
+
+
+def test_an_idle_history_is_copied_once_its_step_tables_are_mostly_garbage(scans):
+    """A history row refers to its step's table of every device stepped with it. An idle
+    device's rows are copied into a table of its own only once most devices of those tables
+    have let their rows of them go (here: two active devices step on past their history
+    length); then the step tables die, and a later compaction copies only newer rows."""
+    import gc
+    import weakref
+
+    from radarmap.filter.config import preset_config
+    from radarmap.service.core import Device, MappingCore
+    from radarmap.service.validation import validate_batch
+
+    config = preset_config("paper")
+    core = MappingCore(ServiceConfig(backend="vectorized"), None, config)
+    devices = [Device(f"d{i}", config, 6, False) for i in range(3)]
+    core.devices = {d.device_id: d for d in devices}
+    idle, active = devices[0], devices[1:]
+
+    def step(group, k):
+        work = []
+        for d in group:
+            s = scans[(5 * int(d.device_id[1:]) + k) % len(scans)]
+            work.append(
+                (d, validate_batch(make_batch(d.device_id, k + 1, s.ue_xy, s.detections)), None)
+            )
+        core._apply(work)
+
+    try:
+        for k in range(6):
+            step(devices, k)
+        history = history_values([idle])[0]
+        tables = [weakref.ref(ref[7]) for ref in idle.history]  # the xy column of each
+        assert idle.history[-1][7] is active[0].history[-1][7]  # shared
+        assert idle.compact_history() is False and idle.view_rows == 6  # all three hold rows
+        for k in range(6, 10):
+            step(active, k)
+        # the active devices let go of their rows of the first four tables: those are copied
+        assert idle.compact_history() is True and idle.view_rows == 2
+        for k in range(10, 12):
+            step(active, k)
+        assert idle.compact_history() is True and idle.view_rows == 0
+        assert len({id(ref[7]) for ref in idle.history}) == 2  # the two copies
+        gc.collect()
+        assert [t() is None for t in tables] == [True] * 6
+        assert history_values([idle])[0] == history
+        step(devices, 12)  # it steps again: the next copy takes only its new row
+        assert idle.view_rows == 1
+        copied = [ref[7] for ref in idle.history][:5]
+        new_row = history_values([idle])[0][-1]
+        for k in range(13, 19):
+            step(active, k)
+        assert idle.compact_history() is True and idle.view_rows == 0
+        assert [ref[7] is c for ref, c in zip(idle.history, copied, strict=False)] == [True] * 5
+        assert history_values([idle])[0] == [*history[1:], new_row]
+    finally:
+        core._executor.shutdown()
+        core._chunk_pool.shutdown()
+
+
 @pytest.mark.parametrize("backend", ["vectorized", "warp"])
 def test_idle_devices_get_filter_states_of_their_own(scans, backend):
     """A step leaves every device's filter state, online map and snapshot as views of the
@@ -803,9 +869,6 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
             snap = d.snapshot
             return [d.filter.mixture.weights, d.online._counters, snap.xy, snap.birth_ids]
 
-        def column(d):  # the xy column of the table the newest history row refers to
-            return d.history[-1][7]
-
         def same_values(devices, mixtures, values):  # a function: its loop variables die
             for d, ref, vals in zip(devices, mixtures, values, strict=True):
                 for name in ("weights", "means", "covs", "types", "birth_ids"):
@@ -815,25 +878,14 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
                 for a, v in zip(arrays(d), vals, strict=True):
                     np.testing.assert_array_equal(a, v)
 
-        bases = [
-            [weakref.ref(a.base) for a in arrays(d)] + [weakref.ref(column(d))] for d in devices
-        ]
+        bases = [[weakref.ref(a.base) for a in arrays(d)] for d in devices]
         # one base per kind of array, the step's (no assert may hold one: they must die)
-        shared = [len({id(b[kind]()) for b in bases}) == 1 for kind in range(5)]
-        assert shared == [True] * 5 and all(b() is not None for b in bases[0])
+        shared = [len({id(b[kind]()) for b in bases}) == 1 for kind in range(4)]
+        assert shared == [True] * 4 and all(b() is not None for b in bases[0])
         assert len(devices[0].snapshot.xy) > 0
         before = [d.filter.mixture.copy() for d in devices]
         values = [[a.copy() for a in arrays(d)] for d in devices]
-
-        def rows_of(devices):  # every history row's values, as plain lists
-            return [
-                [[np.asarray(a).tolist() for a in row] for row in refs_to_rows(d.history)]
-                for d in devices
-            ]
-
-        history = rows_of(devices)
-        history_tables = [weakref.ref(ref[7]) for d in devices for ref in d.history]
-        assert len(history_tables) == 3 * 6
+        history = history_values(devices)
         now = service_core.time.monotonic()
         for d in idle:
             d.stepped_at = now - service_core.IDLE_COMPACT_S
@@ -843,28 +895,14 @@ def test_idle_devices_get_filter_states_of_their_own(scans, backend):
         assert core._next_compact > now
         same_values(devices, before, values)
         assert all(a.base is None for d in idle for a in arrays(d))
-        # the history: one table of the device's own for all its rows
-        assert all(len({id(ref[7]) for ref in d.history}) == 1 for d in idle)
-        assert all(column(d) is not column(active) for d in idle)
         assert all(a.base is not None for a in arrays(active))
         active.stepped_at = now - service_core.IDLE_COMPACT_S
         assert core._compact_idle() == 1
         gc.collect()
-        assert [b() is None for b in bases[0]] == [True] * 5  # nothing holds the step's arrays
-        assert [b() is None for b in history_tables] == [True] * 18  # nor earlier steps'
-        assert rows_of(devices) == history
-
-        # a compacted device steps again: the next compaction copies only its new row
-        own = idle[0].history[0][7]
-        s = scans[0]
-        vb = validate_batch(make_batch(idle[0].device_id, 7, s.ue_xy, s.detections))
-        core._apply([(idle[0], vb, None)])
-        assert idle[0].view_rows == 1 and column(idle[0]) is not own
-        new_row = rows_of(idle[:1])[0][-1]
-        idle[0].stepped_at = now - service_core.IDLE_COMPACT_S
-        assert core._compact_idle() == 1 and idle[0].view_rows == 0
-        assert [ref[7] is own for ref in idle[0].history] == [True] * 6 + [False]
-        assert rows_of(idle[:1])[0] == history[0] + [new_row]
+        assert [b() is None for b in bases[0]] == [True] * 4  # nothing holds the step's arrays
+        # every step table holds the rows of all three histories: nothing to gain by copying
+        assert [d.view_rows for d in devices] == [6, 6, 6]
+        assert history_values(devices) == history
     finally:
         core._executor.shutdown()
         core._chunk_pool.shutdown()
