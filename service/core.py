@@ -270,11 +270,11 @@ class Device:
         with self.lock:
             snap = self.snapshot
             refs = list(self.history) if full else []
-        history = [LandmarkEstimates(*row) for row in refs_to_rows(refs)]
         if full and self._full_cache is not None and self._full_cache[0] == snap.steps:
             return self._full_cache[1]
         out = snapshot_proto(self.device_id, snap)
         if full:
+            history = [LandmarkEstimates(*row) for row in refs_to_rows(refs)]
             out.view = types_pb2.MAP_VIEW_FULL
             out.history_steps = len(history)
             offset = snap.steps - len(history)
