@@ -59,6 +59,7 @@ from radarmap.service.server import ServiceThread
 
 GRPC_PREFIX = "grpc"  # gRPC UEs' device ids: grpc-0000 ... (Zenoh UEs: ue-0000 ...)
 RETRY_CODES = ("RESOURCE_EXHAUSTED", "UNAVAILABLE", "DEADLINE_EXCEEDED")
+MAX_CATCHUP_BATCHES = 100  # most batches of one StreamBatches call of a UE behind schedule
 
 
 def _grpc_soak_load(
@@ -71,7 +72,11 @@ def _grpc_soak_load(
     the UE is behind (no batch is skipped: a slow service slows the UE down). ``mode`` "unary":
     one PushBatch per batch, acknowledged by its reply; "stream": one StreamBatches call per
     ``window`` consecutive batches, each written when due, all acknowledged by the call's
-    reply. A refused batch (unary) or window (stream) is sent again with the same seqs (and
+    reply. A UE behind schedule catches up as a real one would: its call covers every batch
+    already due (up to MAX_CATCHUP_BATCHES), and the batches due at once go in one message
+    (StreamBatchesRequest's repeated field), since a call or a message per batch costs the
+    service's loop far more than the batch. A refused batch (unary) or window (stream) is
+    sent again with the same seqs (and
     their original timestamps) after an exponential back-off (50 ms .. 1 s; the service
     acknowledges what it already accepted as duplicates); at the deadline (t0 + deadline_s) a
     UE stops and its unacknowledged batches count as not sent. Requests are pre-serialized
@@ -120,6 +125,10 @@ def _grpc_soak_load(
             batch += ue.bodies[pingpong_index(k, len(ue.bodies), ue.start)]
             return b"\x0a" + varint(len(batch)) + batch
 
+        def due_count(i: int) -> int:
+            """How many of UE i's batches are due by now."""
+            return max(0, int((time.monotonic() - t0) * rate - i / devices) + 1)
+
         async def when_due(i: int, k: int, stamps: list, j: int) -> None:
             """Wait until UE i's batch k is due; stamp it (stamps[j]) when first sent."""
             nonlocal max_lag
@@ -143,10 +152,17 @@ def _grpc_soak_load(
             sent_at = [0.0]  # when the last batch of the request was handed to grpc
 
             async def requests():
-                for j in range(len(stamps)):
+                j = 0
+                while j < len(stamps):
                     await when_due(i, first + j, stamps, j)
+                    message = [request(i, first + j, stamps[j])]
+                    j += 1
+                    while j < len(stamps) and due_count(i) > first + j:  # due already: join
+                        await when_due(i, first + j, stamps, j)
+                        message.append(request(i, first + j, stamps[j]))
+                        j += 1
                     sent_at[0] = time.monotonic()
-                    yield request(i, first + j, stamps[j])
+                    yield b"".join(message)
 
             while time.monotonic() < end:
                 try:
@@ -171,11 +187,15 @@ def _grpc_soak_load(
             return False
 
         async def ue_main(i: int) -> None:
-            size = 1 if mode == "unary" else window
-            for first in range(0, per_ue, size):
-                n = min(size, per_ue - first)
+            first = 0
+            while first < per_ue:
+                n = 1
+                if mode == "stream":
+                    n = min(max(window, due_count(i) - first), MAX_CATCHUP_BATCHES)
+                n = min(n, per_ue - first)
                 if not await send(i, first, [None] * n):
                     return
+                first += n
 
         await asyncio.gather(*(ue_main(i) for i in range(devices)))
         wall = time.monotonic() - t0
