@@ -168,7 +168,9 @@ class RadarmapClient:
         A message is sent once ``per_message`` batches are collected: for a live UE whose
         batches come from a generator as they are measured, pass ``per_message=1`` (each is
         sent when produced) and end the stream every few batches, since the reply that
-        acknowledges them (after they are durable) comes when the stream ends.
+        acknowledges them (after they are durable) comes when the stream ends. A UE that fell
+        behind sends its backlog as one list with the default ``per_message``: a call or a
+        message per batch costs the service more than the batch.
         Retried on UNAVAILABLE only when ``batches`` is a list or tuple (re-sent whole: the
         service skips the seqs it already has as duplicates).
         """
