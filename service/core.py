@@ -269,9 +269,10 @@ class Device:
         full = view != types_pb2.MAP_VIEW_ONLINE
         with self.lock:
             snap = self.snapshot
-            refs = list(self.history) if full else []
-        if full and self._full_cache is not None and self._full_cache[0] == snap.steps:
-            return self._full_cache[1]
+            cached = self._full_cache if full else None
+            if cached is not None and cached[0] == snap.steps:
+                return cached[1]
+            refs = list(self.history) if full else []  # a cache miss only: the copy costs
         out = snapshot_proto(self.device_id, snap)
         if full:
             history = [LandmarkEstimates(*row) for row in refs_to_rows(refs)]
