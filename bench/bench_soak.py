@@ -36,6 +36,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import math
 import multiprocessing as mp
 import os
 import shutil
@@ -125,16 +126,20 @@ def _grpc_soak_load(
             batch += ue.bodies[pingpong_index(k, len(ue.bodies), ue.start)]
             return b"\x0a" + varint(len(batch)) + batch
 
+        def due_at(i: int, k: int) -> float:
+            """When UE i's batch k is due (monotonic clock)."""
+            return t0 + (k + i / devices) * period
+
         def due_count(i: int) -> int:
-            """How many of UE i's batches are due by now."""
-            return max(0, int((time.monotonic() - t0) * rate - i / devices) + 1)
+            """How many of UE i's batches are due by now (the k with due_at(i, k) <= now)."""
+            return max(0, math.floor((time.monotonic() - t0) * rate - i / devices) + 1)
 
         async def when_due(i: int, k: int, stamps: list, j: int) -> None:
             """Wait until UE i's batch k is due; stamp it (stamps[j]) when first sent."""
             nonlocal max_lag
             if stamps[j] is not None:  # a retry: at once, with its first timestamp
                 return
-            due = t0 + (k + i / devices) * period
+            due = due_at(i, k)
             now = time.monotonic()
             if due > now:
                 await asyncio.sleep(due - now)
@@ -157,7 +162,7 @@ def _grpc_soak_load(
                     await when_due(i, first + j, stamps, j)
                     message = [request(i, first + j, stamps[j])]
                     j += 1
-                    while j < len(stamps) and due_count(i) > first + j:  # due already: join
+                    while j < len(stamps) and due_at(i, first + j) <= time.monotonic():
                         await when_due(i, first + j, stamps, j)
                         message.append(request(i, first + j, stamps[j]))
                         j += 1
