@@ -16,6 +16,7 @@ and what was queued on it is gone. ``--max-pause-ms`` is the service's
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import threading
 import time
@@ -26,25 +27,14 @@ use_source_tree()
 import zenoh  # noqa: E402
 from bench_service import free_port  # noqa: E402
 
-from radarmap.filter import NumpyBatchStepper  # noqa: E402
+from radarmap.filter import GatedStepper  # noqa: E402
 from radarmap.filter.config import preset_config  # noqa: E402
 from radarmap.service.config import ServiceConfig  # noqa: E402
 from radarmap.service.server import ServiceThread  # noqa: E402
 from radarmap_client import UePublisher  # noqa: E402
 from radarmap_client.publisher import zenoh_config  # noqa: E402
 
-GATE = threading.Event()
-
-
-class HeldStepper:
-    """The numpy stepper, waiting for GATE before every step."""
-
-    def __init__(self, config) -> None:
-        self.inner = NumpyBatchStepper(config)
-
-    def step(self, states, ue_xy, detections):
-        GATE.wait(120)
-        return self.inner.step(states, ue_xy, detections)
+GATE = threading.Event()  # the service's filter steps wait for it
 
 
 def main() -> None:
@@ -66,7 +56,8 @@ def main() -> None:
         log_level="ERROR",
     )
     GATE.set()  # the start-up's warm-up steps pass
-    svc = ServiceThread(cfg, HeldStepper, preset_config("paper")).start()
+    stepper = functools.partial(GatedStepper, gate=GATE)
+    svc = ServiceThread(cfg, stepper, preset_config("paper")).start()
     GATE.clear()
     conf = zenoh_config("peer", connect=[endpoint])
     if args.wait_before_close_us is not None:

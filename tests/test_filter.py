@@ -1,13 +1,18 @@
 """The EK-PHD filter's parts: Jacobians, update, births, reduction, and whole-filter behaviour."""
 
+import threading
+
 import numpy as np
 import pytest
 
 from radarmap.filter import (
     EKPHDFilter,
+    FilterState,
+    GatedStepper,
     GaussianMixture,
     MeasurementDrivenBirth,
     MixtureReducer,
+    NumpyBatchStepper,
     PhdConfig,
     PhdUpdater,
     RangeBearingModel,
@@ -287,6 +292,19 @@ def test_step_accepts_empty_detections_and_decays_weights() -> None:
     pruned = EKPHDFilter()  # the paper's pruning threshold drops both after one miss
     pruned.step(np.zeros(2), np.array([[2.0, 0.5]]))
     assert len(pruned.step(np.array([0.1, 0.0]), np.zeros((0, 2))).posterior) == 0
+
+
+def test_gated_stepper_waits_for_its_gate_then_steps_like_numpy() -> None:
+    gate = threading.Event()
+    held = GatedStepper(PhdConfig(), gate=gate, timeout_s=0.05)
+    ue_xy, detections = np.array([[1.0, 2.0]]), [np.array([[2.0, 0.5], [3.0, -1.0]])]
+    with pytest.raises(TimeoutError, match="gate"):
+        held.step([FilterState()], ue_xy, detections)
+    gate.set()
+    got = held.step([FilterState()], ue_xy, detections)[0]
+    want = NumpyBatchStepper(PhdConfig()).step([FilterState()], ue_xy, detections)[0]
+    np.testing.assert_array_equal(got.births.means, want.births.means)
+    np.testing.assert_array_equal(got.gated, want.gated)
 
 
 def test_config_rejects_bad_values_naming_the_field() -> None:

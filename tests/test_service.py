@@ -4,6 +4,7 @@ real Zenoh sessions (peer mode, explicit tcp/127.0.0.1 endpoints, multicast scou
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import signal
@@ -20,7 +21,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from loopback import free_port, wait_for
 
-from radarmap.filter import PhdConfig
+from radarmap.filter import GatedStepper, PhdConfig
 from radarmap.mapping import LandmarkEstimates, OnlineMap, postprocess, refs_to_rows
 from radarmap.measurement import SingleBounceModel, simulate_scans
 from radarmap.scenario import load_scenario
@@ -1224,25 +1225,12 @@ def test_a_failing_stepper_fails_its_batches_and_the_loop_goes_on(scans):
 # -- back-pressure ---------------------------------------------------------------------------
 
 
-class GatedStepper:
-    """The numpy stepper, holding every step until ``gate`` is set (a filter that has fallen
-    behind, made deterministic)."""
-
-    gate = threading.Event()
-
-    def __init__(self, config):
-        from radarmap.filter import NumpyBatchStepper
-
-        self.inner = NumpyBatchStepper(config)
-
-    def step(self, states, ue_xy, detections):
-        assert self.gate.wait(30), "the test never opened the gate"
-        return self.inner.step(states, ue_xy, detections)
+FILTER_GATE = threading.Event()  # held_filter_service's filter steps wait for it
 
 
 @contextlib.contextmanager
 def held_filter_service(**settings):
-    """A service whose filter is held by GatedStepper.gate, with max_pending_total = 8."""
+    """A service whose filter steps wait for FILTER_GATE, with max_pending_total = 8."""
     from radarmap.filter.config import preset_config
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -1255,15 +1243,16 @@ def held_filter_service(**settings):
         batch_min_devices=1,
         **settings,
     )
-    svc = ServiceThread(cfg, GatedStepper, preset_config("paper"))
-    GatedStepper.gate.set()  # the start-up's warm-up steps pass
+    stepper = functools.partial(GatedStepper, gate=FILTER_GATE, timeout_s=30.0)
+    svc = ServiceThread(cfg, stepper, preset_config("paper"))
+    FILTER_GATE.set()  # the start-up's warm-up steps pass
     svc.start()
-    GatedStepper.gate.clear()
+    FILTER_GATE.clear()
     svc.endpoint = endpoint
     try:
         yield svc
     finally:
-        GatedStepper.gate.set()
+        FILTER_GATE.set()
         svc.stop()
 
 
@@ -1286,7 +1275,7 @@ def test_zenoh_reception_pauses_at_max_pending_total_and_loses_nothing(gated_ser
         time.sleep(0.3)
         assert core.stats.zenoh_received == 9 and core.pending_total == 8
         assert core.stats_proto().backpressure_seconds > 0.2
-        GatedStepper.gate.set()
+        FILTER_GATE.set()
         wait_for(lambda: core.stats.applied == 40, what="all 40 samples applied")
     device = core.devices["bp-zen"]
     assert device.snapshot.steps == 40 and device.last_accepted == 40
@@ -1304,7 +1293,7 @@ def test_zenoh_hold_is_bounded_then_samples_are_dropped_and_counted_until_there_
             for k in range(40):
                 pub.publish_scan((60.0, 36.0), [(2.0 + 0.01 * k, 1.5)])
             wait_for(lambda: core.stats.zenoh_dropped.get("backlog") == 31, what="31 shed")
-            GatedStepper.gate.set()
+            FILTER_GATE.set()
             wait_for(lambda: core.stats.applied == 9, what="the 9 taken applied")
             wait_for(lambda: not core.backlogged, what="room again")
             for k in range(5):
@@ -1334,7 +1323,7 @@ def test_grpc_pushes_wait_at_max_pending_total_and_a_late_one_is_not_accepted(ga
         sender.start()
         time.sleep(0.5)
         assert not streamed and "bp-c" not in core.devices  # waiting for room, not accepted
-        GatedStepper.gate.set()
+        FILTER_GATE.set()
         sender.join(20)
         assert streamed and streamed[0].accepted == 5
         again = client.push(batch("bp-b", 1))

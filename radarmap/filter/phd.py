@@ -6,6 +6,7 @@ keep many of them and a batched stepper (``radarmap.kernels``) can advance many 
 batched stepper that the Warp one must match.
 """
 
+import threading
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -210,6 +211,33 @@ class NumpyBatchStepper:
         """Advance every state by one step: UE b is at ``ue_xy[b]`` with ``detections[b]``."""
         ue, dets = batch_inputs(states, ue_xy, detections)
         return [self.step_one(s, u, d) for s, u, d in zip(states, ue, dets, strict=True)]
+
+
+class GatedStepper:
+    """The numpy batch stepper, holding every step until ``gate`` is set.
+
+    A filter that has fallen behind, made deterministic: the back-pressure tests and
+    ``bench/bench_zenoh_hold.py`` keep the gate closed while ingestion fills up. A service
+    takes it as its stepper factory, ``functools.partial(GatedStepper, gate=gate)``. A gate
+    still closed after ``timeout_s`` fails the step (TimeoutError) rather than hang.
+    """
+
+    def __init__(
+        self, config: PhdConfig | None, gate: threading.Event, timeout_s: float = 120.0
+    ) -> None:
+        self.inner = NumpyBatchStepper(config)
+        self.gate = gate
+        self.timeout_s = timeout_s
+
+    def step(
+        self,
+        states: Sequence[FilterState],
+        ue_xy: np.ndarray,
+        detections: Sequence[np.ndarray],
+    ) -> list[StepResult]:
+        if not self.gate.wait(self.timeout_s):
+            raise TimeoutError(f"gate: still closed after {self.timeout_s} s")
+        return self.inner.step(states, ue_xy, detections)
 
 
 class EKPHDFilter:
