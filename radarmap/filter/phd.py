@@ -229,15 +229,12 @@ class GatedStepper:
         self.gate = gate
         self.timeout_s = timeout_s
 
-    def step(
-        self,
-        states: Sequence[FilterState],
-        ue_xy: np.ndarray,
-        detections: Sequence[np.ndarray],
-    ) -> list[StepResult]:
+    def step(self, *inputs: object) -> list[StepResult]:
+        """Once the gate is set: :meth:`NumpyBatchStepper.step` of ``inputs`` (states,
+        ue_xy, detections)."""
         if not self.gate.wait(self.timeout_s):
             raise TimeoutError(f"gate: still closed after {self.timeout_s} s")
-        return self.inner.step(states, ue_xy, detections)
+        return self.inner.step(*inputs)
 
 
 class EKPHDFilter:
