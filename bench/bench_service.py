@@ -601,6 +601,11 @@ def bench_grpc(args) -> dict:
         **load,
         "accepted": accepted,
         "batches_per_s": accepted / load["wall_s"],
+        # CPU per accepted batch: all service processes, and the load generator's
+        "service_cpu_us_per_batch": round(1e6 * sum(r["cpu_s"] for r in reports) / accepted, 1),
+        "generator_cpu_us_per_batch": round(
+            1e4 * load["generator_cpu_percent"] * load["wall_s"] / accepted, 1
+        ),
         "applied_at_end": sum(r["applied"] for r in reports),
         "stepper_calls": sum(r["stepper_calls"] for r in reports),
         "partition_cpu_percent": _partition_cpu_percent(reports),
