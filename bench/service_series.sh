@@ -25,13 +25,14 @@ for i in $(seq 1 "$RUNS"); do
   stamp=$(date -u +%H:%M:%S)
   "$PY" bench/bench_service.py grpc-unary --backend echo --duration 8 \
     > "$OUT/echo_$i.json" 2>/dev/null || exit 1
-  echo "$stamp echo   $(summary "$OUT/echo_$i.json" batches_per_s host_steal_percent)"
+  echo "$stamp echo   $(summary "$OUT/echo_$i.json" batches_per_s service_cpu_us_per_batch \
+    generator_cpu_us_per_batch host_steal_percent)"
   "$PY" bench/bench_service.py zenoh --backend warp --partitions "$PARTITIONS" \
     --devices "$DEVICES" --duration 20 > "$OUT/zenoh_$i.json" 2>/dev/null || exit 1
   echo "$stamp zenoh  $(summary "$OUT/zenoh_$i.json" devices lost latency_ms_p50 \
     latency_ms_p99 latency_ms_max service_cpu_percent generator_cpu_percent host_steal_percent)"
   "$PY" bench/bench_service.py grpc-unary --backend warp --partitions "$PARTITIONS" \
     --duration 10 > "$OUT/unary_$i.json" 2>/dev/null || exit 1
-  echo "$stamp unary  $(summary "$OUT/unary_$i.json" batches_per_s generator_cpu_percent \
-    partition_cpu_percent host_steal_percent)"
+  echo "$stamp unary  $(summary "$OUT/unary_$i.json" batches_per_s service_cpu_us_per_batch \
+    generator_cpu_us_per_batch partition_cpu_percent host_steal_percent)"
 done
