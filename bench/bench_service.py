@@ -550,7 +550,12 @@ def _grpc_load(targets, mode, concurrency, per_message, duration, devices, queue
         for ch in (ch for chs in channels for ch in chs):
             await ch.close()
         queue.put(
-            {"sent": count, "wall_s": wall, "generator_cpu_percent": round(100 * cpu / wall, 1)}
+            {
+                "sent": count,
+                "wall_s": wall,
+                "generator_cpu_s": cpu,
+                "generator_cpu_percent": round(100 * cpu / wall, 1),
+            }
         )
         return count
 
@@ -603,9 +608,7 @@ def bench_grpc(args) -> dict:
         "batches_per_s": accepted / load["wall_s"],
         # CPU per accepted batch: all service processes, and the load generator's
         "service_cpu_us_per_batch": round(1e6 * sum(r["cpu_s"] for r in reports) / accepted, 1),
-        "generator_cpu_us_per_batch": round(
-            1e4 * load["generator_cpu_percent"] * load["wall_s"] / accepted, 1
-        ),
+        "generator_cpu_us_per_batch": round(1e6 * load["generator_cpu_s"] / accepted, 1),
         "applied_at_end": sum(r["applied"] for r in reports),
         "stepper_calls": sum(r["stepper_calls"] for r in reports),
         "partition_cpu_percent": _partition_cpu_percent(reports),
