@@ -293,21 +293,68 @@ class _PartitionProcess:
         return self.call("report")
 
 
-def _echo_main(conn) -> None:
-    """A plain grpc.aio server whose PushBatch answers at once (the reference of
-    ``--backend echo``: what grpc.aio itself costs per call on this host)."""
+ECHO_SYNC_THREADS = 4
+"""Handler threads of ``--backend echo-sync`` (2-8 gave the same cost per call here)."""
+
+
+def _echo_main(conn, sync: bool) -> None:
+    """A plain gRPC server whose PushBatch answers at once: grpc.aio (``--backend echo``,
+    the reference: what grpc.aio itself costs per call on this host) or, with ``sync``,
+    grpc's thread-pool server (``--backend echo-sync``), which the issue's grpc.aio service
+    may not use but which shows what the asyncio layer costs."""
     import grpc
 
     from radarmap_client.v1 import mapping_service_pb2 as pb
     from radarmap_client.v1 import mapping_service_pb2_grpc as pb_grpc
 
     calls = 0
+    counting = threading.Lock()  # the sync server answers on several threads
+
+    def answer(request):
+        nonlocal calls
+        with counting:
+            calls += 1
+        return pb.PushBatchResponse(device_id=request.batch.device_id, seq=request.batch.seq)
 
     class Echo(pb_grpc.MappingServiceServicer):
         async def PushBatch(self, request, context):  # noqa: N802
-            nonlocal calls
-            calls += 1
-            return pb.PushBatchResponse(device_id=request.batch.device_id, seq=request.batch.seq)
+            return answer(request)
+
+    class SyncEcho(pb_grpc.MappingServiceServicer):
+        def PushBatch(self, request, context):  # noqa: N802
+            return answer(request)
+
+    def serve(msg: str) -> bool:
+        """Answer one message of the bench's pipe; False on "stop"."""
+        nonlocal cpu0, wall0, calls0
+        if msg == "stop":
+            return False
+        if msg == "start":
+            cpu0, wall0, calls0 = time.process_time(), time.monotonic(), calls
+            conn.send(None)
+        else:
+            n = calls - calls0
+            conn.send(
+                {"accepted": n, "applied": n, "stepper_calls": 0,
+                 "cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - wall0,
+                 "threads_cpu_percent": {}}
+            )  # fmt: skip
+        return True
+
+    cpu0 = wall0 = 0.0
+    calls0 = 0
+    if sync:
+        from concurrent.futures import ThreadPoolExecutor
+
+        server = grpc.server(ThreadPoolExecutor(ECHO_SYNC_THREADS))
+        pb_grpc.add_MappingServiceServicer_to_server(SyncEcho(), server)
+        port = server.add_insecure_port("127.0.0.1:0")
+        server.start()
+        conn.send(("ready", f"127.0.0.1:{port}"))
+        while serve(conn.recv()):
+            pass
+        server.stop(0)
+        return
 
     async def main() -> None:
         server = grpc.aio.server()
@@ -316,28 +363,20 @@ def _echo_main(conn) -> None:
         await server.start()
         conn.send(("ready", f"127.0.0.1:{port}"))
         loop = asyncio.get_running_loop()
-        while (msg := await loop.run_in_executor(None, conn.recv)) != "stop":
-            if msg == "start":
-                cpu0, wall0, calls0 = time.process_time(), time.monotonic(), calls
-                conn.send(None)
-            else:
-                n = calls - calls0
-                conn.send(
-                    {"accepted": n, "applied": n, "stepper_calls": 0,
-                     "cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - wall0,
-                     "threads_cpu_percent": {}}
-                )  # fmt: skip
+        while serve(await loop.run_in_executor(None, conn.recv)):
+            pass
         await server.stop(0)
 
     asyncio.run(main())
 
 
 class _EchoProcess(_PartitionProcess):
-    """The echo server of ``--backend echo`` in its own process, reporting like a service."""
+    """The echo server of ``--backend echo`` (``echo-sync``: ``sync``) in its own process,
+    reporting like a service."""
 
-    def __init__(self, ctx) -> None:
+    def __init__(self, ctx, sync: bool = False) -> None:
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_echo_main, args=(child,))
+        self._proc = ctx.Process(target=_echo_main, args=(child, sync))
 
 
 def partition_patterns(k: int, partitions: int) -> list[str]:
@@ -571,8 +610,9 @@ def bench_grpc(args) -> dict:
     ]
     ctx = mp.get_context("spawn")
     with contextlib.ExitStack() as stack:
-        if args.backend == "echo":
-            probes = [stack.enter_context(_EchoProcess(ctx)) for _ in cfgs]
+        if args.backend in ("echo", "echo-sync"):
+            sync = args.backend == "echo-sync"
+            probes = [stack.enter_context(_EchoProcess(ctx, sync)) for _ in cfgs]
         else:
             probes = _start_services(stack, ctx, cfgs, args.backend)
         for probe in probes:
@@ -622,10 +662,11 @@ def main() -> int:
     p.add_argument("mode", choices=["zenoh", "grpc-unary", "grpc-stream"])
     p.add_argument(
         "--backend",
-        choices=["numpy", "vectorized", "warp", "null", "echo"],
+        choices=["numpy", "vectorized", "warp", "null", "echo", "echo-sync"],
         default="numpy",
         help="null: the service without the filter; echo (grpc modes): a plain grpc.aio server "
-        "answering PushBatch at once instead of the service, the host's reference",
+        "answering PushBatch at once instead of the service, the host's reference; echo-sync: "
+        "the same on grpc's thread-pool server",
     )
     p.add_argument("--devices", type=int, default=1000)
     p.add_argument("--rate", type=float, default=10.0)
