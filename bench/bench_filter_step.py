@@ -4,6 +4,9 @@
     PYTHONPATH=/tmp/site:. python bench/bench_filter_step.py --device cuda:0 --out DIR
     ncu -k regex:fused_step_kernel -c 4 --section Occupancy ... \
         python bench/bench_filter_step.py --device cuda:0 --kernel-times-only
+    # what stage K adds: the kernel cut short after it (K = 1 .. 7; 7 is the whole kernel)
+    ncu -k regex:fused_step_kernel --launch-skip 1 -c 1 --metrics smsp__inst_executed.sum \
+        python bench/bench_filter_step.py --device cuda:0 --kernel-times-only --stage-cut K
 
 Synthetic batches (radarmap.kernels.synthetic.dense_batch): J components per UE near
 landmarks, M detections per UE of which ~80 % come from those landmarks. Every timed step
@@ -192,6 +195,21 @@ def kernel_times(device: str, block_dims=(32, 64)) -> dict[int, dict[str, float]
     return {bd: step_device_ms(states, args, device, bd) for bd in block_dims}
 
 
+def cut_kernel_times(device: str, last_stage: int) -> dict[str, float]:
+    """:func:`step_device_ms` of one B = 10 000 step at 32 lanes whose fused kernel stops
+    after ``last_stage`` (``fused_step._make_fused_step_kernel``: a probe whose UEs come out
+    empty); the module's kernel is restored after."""
+    states, args = dense_10k_args(device)
+    default = fused_step.fused_step_kernel
+    fused_step.fused_step_kernel = fused_step._make_fused_step_kernel(
+        one_lane=False, cuda_max_registers=fused_step.CUDA_MAX_REGISTERS, last_stage=last_stage
+    )
+    try:
+        return step_device_ms(states, args, device, 32)
+    finally:
+        fused_step.fused_step_kernel = default
+
+
 def register_cap_sweep(
     device: str, repeats: int, caps: tuple[int | None, ...] = (None, 56, 64, 72, 80, 96)
 ) -> dict[str, float]:
@@ -302,15 +320,25 @@ def main() -> None:
     parser.add_argument("--kernel-times-only", action="store_true",
                         help="only split one fused B = 10 000 step by kernel (CUDA devices); "
                         "short enough to run under ncu")  # fmt: skip
+    parser.add_argument("--stage-cut", type=int, default=None, metavar="K",
+                        help="with --kernel-times-only: the fused kernel cut short after stage "
+                        "K (1-7, 7 the whole kernel), 32 lanes, under ncu for what each stage "
+                        "adds (fused_step's docstring lists the stages)")  # fmt: skip
     parser.add_argument("--quick", action="store_true",
                         help="only B = 10 000 (J = 50, M = 30), the numpy check, the 32/64-lane "
                         "sweep and the kernel split: what a short GPU call can hold")  # fmt: skip
     args = parser.parse_args()
+    if args.stage_cut is not None and not args.kernel_times_only:
+        parser.error("--stage-cut: only with --kernel-times-only")
     kb.init_warp()
     extra = [d for d in (args.device or []) if d != "cpu"]
     if args.kernel_times_only:
         for d in extra:
-            print(f"{d}: device ms by kernel, one fused B=10000 step:", json.dumps(kernel_times(d)))
+            if args.stage_cut is None:
+                times = kernel_times(d)
+            else:
+                times = {32: cut_kernel_times(d, args.stage_cut)}
+            print(f"{d}: device ms by kernel, one fused B=10000 step:", json.dumps(times))
         return
     rows = []
     cases = [(1, 50, 30), (100, 50, 30), (10_000, 50, 30)]

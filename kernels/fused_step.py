@@ -96,14 +96,22 @@ def detected_mass(
     return detection_probability * w * wp.exp(log_norm - f64(0.5) * d2)
 
 
-def _make_fused_step_kernel(one_lane: bool, cuda_max_registers: int | None = None) -> wp.Kernel:
+def _make_fused_step_kernel(
+    one_lane: bool, cuda_max_registers: int | None = None, last_stage: int = 7
+) -> wp.Kernel:
     """The fused step kernel for one lane per UE (``one_lane``: the CPU) or several (CUDA);
     ``cuda_max_registers`` caps the registers per thread on CUDA (``__maxnreg__``).
 
     One body, two kernels: the one-lane stages (range-sorted gating window, component-major
     denominators, stage 1's moments read back, running sums) are chosen at code generation
     (``wp.static``), so the several-lane kernel carries none of their code or registers.
+
+    ``last_stage`` < 7 builds a probe, not a filter step: it runs stages 1 .. ``last_stage``
+    and reports every UE empty, so what each stage adds to the kernel's time and instruction
+    count can be measured (``bench_filter_step.py --kernel-times-only --stage-cut K``).
     """
+    if not 1 <= last_stage <= 7:
+        raise ValueError(f"last_stage: {last_stage} is not a stage (1-7)")
 
     @wp.kernel(enable_backward=False, module="unique", cuda_max_registers=cuda_max_registers)
     def fused_step_kernel(
@@ -273,6 +281,7 @@ def _make_fused_step_kernel(one_lane: bool, cuda_max_registers: int | None = Non
             if not ok:
                 status[0] = 1
 
+        ok = ok and wp.static(last_stage >= 2)
         # 2. per detection: lambda_c + sum_i P_D w_i q_ij over the gated i (detection_norm_kernel);
         # one lane (the CPU) walks the gate bits component-major instead, each word read once and
         # only the gated pairs visited, adding to each detection's sum in the same order of i
@@ -312,6 +321,7 @@ def _make_fused_step_kernel(one_lane: bool, cuda_max_registers: int | None = Non
                 det_gated[d0 + j] = g
         barrier()
 
+        ok = ok and wp.static(last_stage >= 3)
         # 3. per component: the missed copy, then the gated pairs' posteriors (missed_kernel,
         # detected_kernel); several lanes recompute the terms rather than store them (one lane reads
         # stage 1's back: no memory traffic to save there). A component's first pair
@@ -372,6 +382,7 @@ def _make_fused_step_kernel(one_lane: bool, cuda_max_registers: int | None = Non
                         bits = bits & (bits - ONE)
         barrier()
 
+        ok = ok and wp.static(last_stage >= 4)
         # 4. prune and sort by weight, stable, descending (prune_rank_kernel): sorted_cand holds
         # candidate rows; one lane (the CPU) merge-sorts, O(n log n), several lanes rank in
         # parallel, O(n) each
@@ -389,6 +400,7 @@ def _make_fused_step_kernel(one_lane: bool, cuda_max_registers: int | None = Non
                     sorted_cand[base + rank] = k
         barrier()
 
+        ok = ok and wp.static(last_stage >= 5)
         # 5. merge-gate bit rows per (sorted position, word) (merge_rows_kernel), then the heads
         # (merge_heads_kernel) by one lane; one lane alone (the CPU) does both in one greedy pass
         n_words = (n + 63) // 64  # words past the last candidate stay unread
@@ -408,6 +420,7 @@ def _make_fused_step_kernel(one_lane: bool, cuda_max_registers: int | None = Non
             n_heads[b] = pick_heads(members, base, n, n_words, heads)
         barrier()
 
+        ok = ok and wp.static(last_stage >= 6)
         # 6. per cluster: moment matching (merge_clusters_kernel), the cap, the write
         nh = int(0)
         if ok:
@@ -448,7 +461,8 @@ def _make_fused_step_kernel(one_lane: bool, cuda_max_registers: int | None = Non
                     oP[dst] = sP[base + hc]
                     otype[dst] = ctype[first]
                     obid[dst] = cbid[first]
-
+        ok = ok and wp.static(last_stage >= 7)
+        if ok:
             # 7. per detection: births of the ungated ones after the posterior (births_kernel)
             n_birth = int(0)
             for j in range(M):
@@ -478,6 +492,11 @@ def _make_fused_step_kernel(one_lane: bool, cuda_max_registers: int | None = Non
                 birth_count[b] = n_birth
                 total_count[b] = post + 2 * n_birth
                 next_birth_out[b] = bid0 + wp.int64(n_birth)
+        if wp.static(last_stage < 7) and lane == 0:  # a probe: every UE empty
+            post_count[b] = 0
+            birth_count[b] = 0
+            total_count[b] = 0
+            next_birth_out[b] = next_birth_id[b]
 
     return fused_step_kernel
 

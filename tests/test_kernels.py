@@ -477,6 +477,30 @@ def test_fused_step_dense_and_slot_growth(block_dim: int) -> None:
     assert capacity.pairs == 0  # the multi-launch step never ran
 
 
+def test_a_fused_kernel_cut_after_a_stage_reports_every_ue_empty(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The probe of ``bench_filter_step.py --stage-cut``: a fused kernel that stops after
+    stage 3 leaves no component and no birth in any UE, where the whole kernel (stage 7, the
+    default) leaves both; a stage outside 1-7 is refused, naming ``last_stage``."""
+    with pytest.raises(ValueError, match="last_stage"):
+        fused_step._make_fused_step_kernel(one_lane=True, last_stage=0)
+    states, ue, dets = dense_batch(4, 20, 10, seed=5)
+    det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])])
+
+    def one_step() -> tuple[list[int], list[int]]:
+        """Per UE: the posterior components of one step, and the components after it."""
+        batch = kb.DeviceMixtureBatch.from_states(states, device=DEVICE, block_dim=1)
+        out = batch.step(ue, det_off, np.concatenate(dets))
+        return out.posterior_count.numpy().tolist(), [len(t.mixture) for t in batch.to_states()]
+
+    posterior, after = one_step()
+    assert min(posterior) > 0 and min(after) > 0
+    cut = fused_step._make_fused_step_kernel(one_lane=True, last_stage=3)
+    monkeypatch.setattr(fused_step, "fused_step_kernel_one_lane", cut)
+    assert one_step() == ([0] * 4, [0] * 4)
+
+
 def test_fused_step_falls_back_for_ues_beyond_its_limits() -> None:
     """A UE of more candidates than a slot holds, or of more than 128 detections, sends the
     whole batch through the multi-launch step, which equals numpy's."""
