@@ -24,10 +24,12 @@ fused kernel is timed by its register cap per thread (fused_step.CUDA_MAX_REGIST
 """
 
 import argparse
+import contextlib
 import copy
 import json
 import statistics
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from benchlib import REPO, use_source_tree
@@ -195,19 +197,26 @@ def kernel_times(device: str, block_dims=(32, 64)) -> dict[int, dict[str, float]
     return {bd: step_device_ms(states, args, device, bd) for bd in block_dims}
 
 
+@contextlib.contextmanager
+def several_lane_kernel(**options: object) -> Iterator[None]:
+    """The module's several-lane fused kernel replaced, for the block, by
+    ``fused_step._make_fused_step_kernel(one_lane=False, **options)``; restored after."""
+    default = fused_step.fused_step_kernel
+    fused_step.fused_step_kernel = fused_step._make_fused_step_kernel(one_lane=False, **options)
+    try:
+        yield
+    finally:
+        fused_step.fused_step_kernel = default
+
+
 def cut_kernel_times(device: str, last_stage: int) -> dict[str, float]:
     """:func:`step_device_ms` of one B = 10 000 step at 32 lanes whose fused kernel stops
     after ``last_stage`` (``fused_step._make_fused_step_kernel``: a probe whose UEs come out
-    empty); the module's kernel is restored after."""
+    empty)."""
     states, args = dense_10k_args(device)
-    default = fused_step.fused_step_kernel
-    fused_step.fused_step_kernel = fused_step._make_fused_step_kernel(
-        one_lane=False, cuda_max_registers=fused_step.CUDA_MAX_REGISTERS, last_stage=last_stage
-    )
-    try:
+    cap = fused_step.CUDA_MAX_REGISTERS
+    with several_lane_kernel(cuda_max_registers=cap, last_stage=last_stage):
         return step_device_ms(states, args, device, 32)
-    finally:
-        fused_step.fused_step_kernel = default
 
 
 def register_cap_sweep(
@@ -215,19 +224,14 @@ def register_cap_sweep(
 ) -> dict[str, float]:
     """Device milliseconds of the fused kernel in one B = 10 000, J = 50, M = 30 step (32
     lanes) by its register cap per thread (``None``: the compiler's choice), medians of
-    ``repeats``; each cap's kernel replaces the module's for the run, then it is restored."""
+    ``repeats``; each cap's kernel replaces the module's for the run."""
     states, args = dense_10k_args(device)
-    default = fused_step.fused_step_kernel
     out = {}
-    try:
-        for cap in caps:
-            kernel = fused_step._make_fused_step_kernel(one_lane=False, cuda_max_registers=cap)
-            fused_step.fused_step_kernel = kernel
+    for cap in caps:
+        with several_lane_kernel(cuda_max_registers=cap):
             runs = [step_device_ms(states, args, device, 32) for _ in range(repeats)]
-            fused = [next(v for k, v in r.items() if "fused_step" in k) for r in runs]
-            out[str(cap)] = statistics.median(fused)
-    finally:
-        fused_step.fused_step_kernel = default
+        fused = [next(v for k, v in r.items() if "fused_step" in k) for r in runs]
+        out[str(cap)] = statistics.median(fused)
     return out
 
 
