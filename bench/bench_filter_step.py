@@ -158,7 +158,7 @@ def dense_10k_args(device: str) -> tuple[list[FilterState], tuple[wp.array, ...]
     return states, args
 
 
-def block_dim_sweep(device: str, repeats: int, block_dims=(8, 16, 32)) -> dict[int, float]:
+def block_dim_sweep(device: str, repeats: int, block_dims=(32, 64, 128)) -> dict[int, float]:
     """Seconds per fused B = 10 000, J = 50, M = 30 step by lanes per UE."""
     states, args = dense_10k_args(device)
     out = {}
@@ -191,31 +191,10 @@ def step_device_ms(
     return dict(sorted(per_kernel.items(), key=lambda kv: -kv[1]))
 
 
-def kernel_times(device: str, block_dims=(32,)) -> dict[int, dict[str, float]]:
+def kernel_times(device: str, block_dims=(32, 64)) -> dict[int, dict[str, float]]:
     """:func:`step_device_ms` of one fused B = 10 000 step by lanes per UE."""
     states, args = dense_10k_args(device)
     return {bd: step_device_ms(states, args, device, bd) for bd in block_dims}
-
-
-def blocks_per_sm_sweep(
-    device: str, repeats: int, per_sm: tuple[int, ...] = (4, 8, 12, 16, 24, 32)
-) -> dict[int, float]:
-    """Device milliseconds of the fused kernel in one B = 10 000 step (32 lanes) by the
-    blocks per SM it is launched on (``fused_step.BLOCKS_PER_SM_CUDA``, replaced for the run),
-    medians of ``repeats``."""
-    states, args = dense_10k_args(device)
-    default = fused_step.BLOCKS_PER_SM_CUDA
-    out = {}
-    try:
-        for blocks in per_sm:
-            fused_step.BLOCKS_PER_SM_CUDA = blocks
-            runs = [step_device_ms(states, args, device, 32) for _ in range(repeats)]
-            out[blocks] = statistics.median(
-                next(v for k, v in r.items() if "fused_step" in k) for r in runs
-            )
-    finally:
-        fused_step.BLOCKS_PER_SM_CUDA = default
-    return out
 
 
 @contextlib.contextmanager
@@ -343,14 +322,14 @@ def main() -> None:
     parser.add_argument("--skip-cpu", action="store_true",
                         help="no Warp CPU device (slimmed Warp on the GPU machine)")  # fmt: skip
     parser.add_argument("--kernel-times-only", action="store_true",
-                        help="only split one fused B = 10 000 step by kernel and time its fused "
-                        "kernel by blocks per SM (CUDA devices); short enough to run under ncu")  # fmt: skip
+                        help="only split one fused B = 10 000 step by kernel (CUDA devices); "
+                        "short enough to run under ncu")  # fmt: skip
     parser.add_argument("--stage-cut", type=int, default=None, metavar="K",
                         help="with --kernel-times-only: the fused kernel cut short after stage "
                         "K (1-7, 7 the whole kernel), 32 lanes, under ncu for what each stage "
                         "adds (fused_step's docstring lists the stages)")  # fmt: skip
     parser.add_argument("--quick", action="store_true",
-                        help="only B = 10 000 (J = 50, M = 30), the numpy check, the 16/32-lane "
+                        help="only B = 10 000 (J = 50, M = 30), the numpy check, the 32/64-lane "
                         "sweep and the kernel split: what a short GPU call can hold")  # fmt: skip
     args = parser.parse_args()
     if args.stage_cut is not None and not args.kernel_times_only:
@@ -361,8 +340,6 @@ def main() -> None:
         for d in extra:
             if args.stage_cut is None:
                 times = kernel_times(d)
-                sweep = blocks_per_sm_sweep(d, 3)
-                print(f"{d}: fused kernel ms by blocks per SM:", json.dumps(sweep))
             else:
                 times = {32: cut_kernel_times(d, args.stage_cut)}
             print(f"{d}: device ms by kernel, one fused B=10000 step:", json.dumps(times))
@@ -385,7 +362,7 @@ def main() -> None:
     overhead = {d: host_overhead(d, 20) for d in warp_devices}
     stages = {} if args.quick else {d: stage_profile(10_000, 50, 30, d, 3) for d in extra}
     cpu_stages = {} if args.skip_cpu or args.quick else stage_profile(300, 50, 30, "cpu", 3)
-    lanes = (16, 32) if args.quick else (8, 16, 32)
+    lanes = (32, 64) if args.quick else (32, 64, 128)
     sweeps = {d: block_dim_sweep(d, 5, lanes) for d in extra}
     cuda = [d for d in extra if wp.get_device(d).is_cuda]
     kernels_ms = {d: kernel_times(d) for d in cuda}

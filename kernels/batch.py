@@ -693,17 +693,17 @@ def launch_fused_step(
     c: PhdConfig,
     block_dim: int,
     B: int,
+    n_comp: int,
+    n_det: int,
     cand_slot: int,
     reads: list[wp.array],
     writes: list[wp.array],
 ) -> None:
-    """One launch of the fused step kernel over B UEs (on :func:`fused_step.fused_blocks`
-    blocks): ``reads`` are its inputs from ``comp_off`` to ``next_birth_id`` and ``writes`` its
-    outputs from ``status`` to ``next_birth_out``, in its signature's order; the settings come
-    from ``c`` and the rest from ``scratch``."""
-    blocks = F.fused_blocks(wp.get_device(scratch.device), B)
-    n_cand = blocks * cand_slot
-    n_det_rows = blocks * F.MAX_DETECTIONS
+    """One launch of the fused step kernel over B UEs (``n_comp`` components, ``n_det``
+    detections in all): ``reads`` are its inputs from ``comp_off`` to ``next_birth_id`` and
+    ``writes`` its outputs from ``status`` to ``next_birth_out``, in its signature's order;
+    the settings come from ``c`` and the rest from ``scratch``."""
+    n_cand = B * cand_slot
 
     def per(n: int, *named: tuple[str, type]) -> list[wp.array]:
         return [scratch.get(name, n, dtype) for name, dtype in named]
@@ -713,16 +713,16 @@ def launch_fused_step(
         _noise(tuple(c.measurement_cov.ravel().tolist())), c.survival_probability,
         int(c.reflector_jacobian == "exact"), c.gate_threshold, c.detection_probability,
         c.clutter_intensity, c.prune_threshold, c.merge_threshold, int(c.max_components),
-        c.birth_weight, cand_slot, B, blocks,
-        *per(n_cand, ("w_pred", wp.float64), ("h_pred", wp.vec2d), ("S_inv", wp.mat22d),
+        c.birth_weight, cand_slot,
+        *per(n_comp, ("w_pred", wp.float64), ("h_pred", wp.vec2d), ("S_inv", wp.mat22d),
              ("log_norm", wp.float64)),
-        *per(n_cand if block_dim == 1 else 1, ("pred_mean", wp.vec2d), ("pred_cov", wp.mat22d),
+        *per(n_comp if block_dim == 1 else 1, ("pred_mean", wp.vec2d), ("pred_cov", wp.mat22d),
              ("gain", wp.mat22d), ("post_cov", wp.mat22d)),
-        *per(n_det_rows if block_dim == 1 else 1, ("range_sorted", wp.float64),
+        *per(n_det if block_dim == 1 else 1, ("range_sorted", wp.float64),
              ("range_order", wp.int32)),
-        scratch.get("gate_bits", n_cand, wp.uint64, F.GATE_WORDS),
-        scratch.get("gate_count", n_cand, wp.int32),
-        scratch.get("denom", n_det_rows, wp.float64),
+        scratch.get("gate_bits", n_comp, wp.uint64, F.GATE_WORDS),
+        scratch.get("gate_count", n_comp, wp.int32),
+        scratch.get("denom", n_det, wp.float64),
         *per(n_cand, ("cw", wp.float64), ("cm", wp.vec2d), ("cP", wp.mat22d),
              ("cP_inv", wp.mat22d), ("ctype", wp.int32), ("cbid", wp.int64)),
         *per(n_cand, ("sw", wp.float64), ("sm", wp.vec2d), ("sP", wp.mat22d), ("keep", wp.int32)),
@@ -741,11 +741,9 @@ def launch_fused_step(
         # the recorded launch saves ~0.2 ms of packing per CPU step; on an H200 it made no
         # measurable difference (bench/RESULTS.md, session 16), so CUDA keeps the plain one
         with _cpu_tile_launch:
-            scratch.launch_tiled(kernel, blocks, inputs, block_dim)
+            scratch.launch_tiled(kernel, B, inputs, block_dim)
     else:
-        wp.launch_tiled(
-            kernel, dim=[blocks], inputs=inputs, block_dim=block_dim, device=scratch.device
-        )
+        wp.launch_tiled(kernel, dim=[B], inputs=inputs, block_dim=block_dim, device=scratch.device)
 
 
 class DeviceMixtureBatch:
@@ -949,7 +947,7 @@ class DeviceMixtureBatch:
     ) -> tuple[Mixtures, DeviceStepOutput]:
         """One try of :meth:`_fused_step`; the state is only changed when status[0] stays 0."""
         d, c, B, mix = self.device, self.config, self.num_ues, self.mixtures
-        n_det = z.shape[0]
+        n_comp, n_det = mix.weights.shape[0], z.shape[0]
         J_max = int(c.max_components)
         n_out = B * J_max + 2 * n_det
         scratch = fused_scratch(d)
@@ -963,7 +961,7 @@ class DeviceMixtureBatch:
                  self.ue_prev, self.has_prev, ue, det_off, z, self.next_birth_id]  # fmt: skip
         writes = [status, gated, padded.weights, padded.means, padded.covs, padded.types,
                   padded.birth_ids, post_count, birth_count, total, next_ids]  # fmt: skip
-        launch_fused_step(scratch, c, self.block_dim, B, cand_slot, reads, writes)
+        launch_fused_step(scratch, c, self.block_dim, B, n_comp, n_det, cand_slot, reads, writes)
         new = Mixtures.allocate(n_out, _offsets(total))
         _launch(
             K.compact_kernel,
@@ -1195,7 +1193,7 @@ class WarpBatchStepper(FlatBatchStepper):
 
         def attempt(cand_slot: int) -> tuple[int, int]:
             status_view[:2] = 0
-            launch_fused_step(scratch, c, block_dim, B, cand_slot, reads, writes)
+            launch_fused_step(scratch, c, block_dim, B, n_comp, n_det, cand_slot, reads, writes)
             return int(status_view[0]), int(status_view[1])
 
         if not self.capacity.fit_fused(attempt):

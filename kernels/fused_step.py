@@ -2,8 +2,7 @@
 """The whole EK-PHD step of a UE in one block: one launch for a ragged batch of UEs (float64).
 
 ``fused_step_kernel`` (several lanes, CUDA) and ``fused_step_kernel_one_lane`` (block_dim 1,
-the CPU; :func:`_make_fused_step_kernel`) are launched tiled over ``num_blocks`` blocks, block
-blk stepping UEs b = blk, blk + num_blocks, ... in turn (:func:`fused_blocks`); the lanes
+the CPU; :func:`_make_fused_step_kernel`) are launched tiled, one block per UE b; the lanes
 share the stages of :mod:`radarmap.kernels.phd_kernels` (same operation order, so the results
 equal the multi-launch step and the numpy stepper to rounding) and meet at a barrier between
 stages:
@@ -20,11 +19,9 @@ stages:
 
 Only the gated pairs' likelihoods are evaluated (a pair outside the gate adds an exact 0 to
 the denominator) and nothing per pair is stored but one gate bit, so a step reads its inputs,
-writes its outputs and keeps its candidates in per-block scratch slots of ``cand_slot`` rows.
+writes its outputs and keeps its candidates in per-UE scratch slots of ``CAND_SLOT`` rows.
 What a stage writes for the next stays in global scratch, read after a barrier (which makes
-it visible to the block's lanes). The scratch is the block's, not the UE's, so that on CUDA,
-with about as many blocks as the card holds at once, it stays in L2 from UE to UE instead of
-being written back to DRAM for each UE. Shared-memory tiles of it (~31 KB per block) limited an
+it visible to the block's lanes): shared-memory tiles of it (~31 KB per block) limited an
 H100 to 6-7 blocks per SM and made the kernel slower (ncu, bench/RESULTS.md), and on the CPU
 their copies cost ~8 us per UE.
 A UE with more candidates than a slot holds, or with more than ``MAX_DETECTIONS``
@@ -71,19 +68,10 @@ _GATE_WORDS = 2
 GATE_WORDS = wp.constant(_GATE_WORDS)  # 64-bit gate words per component
 MAX_DETECTIONS = wp.constant(64 * _GATE_WORDS)  # per UE: one gate bit per detection
 GATE_SCREEN_MARGIN = wp.constant(wp.float64(1.0 + 1e-6))  # see stage 1
-BLOCKS_PER_SM_CUDA = 16  # fused_blocks: blocks per SM of the several-lane kernel on CUDA
 BLOCK_DIM_CUDA = 32  # lanes per UE on CUDA: best of 32-256 on an H100 without tiles (dc87a5b)
 # Registers per thread of the several-lane kernel (__maxnreg__): 72 made the B = 10 000 kernel
 # 7 % faster on an H100 than none (128 used) in bench_filter_step's sweep of 48-128
 CUDA_MAX_REGISTERS = 72
-
-
-def fused_blocks(device: wp.Device, num_ues: int) -> int:
-    """Blocks of a fused launch over ``num_ues`` UEs: on CUDA ``BLOCKS_PER_SM_CUDA`` per SM (about
-    what is resident at once, so the blocks' scratch stays in L2), on the CPU one (its blocks
-    run one after another on the calling thread)."""
-    per_device = device.sm_count * BLOCKS_PER_SM_CUDA if device.is_cuda else 1
-    return max(1, min(num_ues, per_device))
 
 
 @wp.func_native("WP_TILE_SYNC();")
@@ -231,9 +219,7 @@ def _make_fused_step_kernel(
         max_components: int,
         birth_weight: f64,
         cand_slot: int,
-        num_ues: int,
-        num_blocks: int,
-        # per-component scratch, block blk's rows blk * cand_slot ...
+        # per-component scratch (comp_off layout)
         w_pred: wp.array(dtype=f64),
         h_pred: wp.array(dtype=vec2d),
         S_inv: wp.array(dtype=mat22d),
@@ -244,15 +230,14 @@ def _make_fused_step_kernel(
         pred_cov: wp.array(dtype=mat22d),
         gain: wp.array(dtype=mat22d),
         post_cov: wp.array(dtype=mat22d),
-        # one lane only, per-detection (rows blk * MAX_DETECTIONS ...): the ranges sorted, and
-        # their detections
+        # one lane only, per-detection (det_off layout): the ranges sorted, and their detections
         range_sorted: wp.array(dtype=f64),
         range_order: wp.array(dtype=i32),
         gate_bits: wp.array2d(dtype=wp.uint64),
         gate_count: wp.array(dtype=i32),
-        # per-detection scratch (rows blk * MAX_DETECTIONS ...)
+        # per-detection scratch (det_off layout)
         denom: wp.array(dtype=f64),
-        # block blk's candidate rows blk * cand_slot ... (blk + 1) * cand_slot
+        # per-UE candidate slots: rows b * cand_slot ... (b + 1) * cand_slot
         cw: wp.array(dtype=f64),
         cm: wp.array(dtype=vec2d),
         cP: wp.array(dtype=mat22d),
@@ -283,323 +268,313 @@ def _make_fused_step_kernel(
     ):
         """One EK-PHD step of UE b (the stages of the module docstring). Every lane reaches every
         barrier: a lane with nothing to do in a stage skips its loop, none returns early."""
-        blk, lane = wp.tid()
+        b, lane = wp.tid()
         lanes = wp.block_dim()
-        for b in range(blk, num_ues, num_blocks):
-            c0 = comp_off[b]
-            J = comp_off[b + 1] - c0
-            d0 = det_off[b]
-            M = det_off[b + 1] - d0
-            now = ue[b]
-            prev = now
-            if has_prev[b] != 0:
-                prev = ue_prev[b]
-            base = blk * cand_slot  # this block's candidate rows
-            cs = base  # and its component rows (J <= the candidates <= cand_slot)
-            ds = blk * MAX_DETECTIONS
-            slot = b * max_components + 2 * d0  # phd_kernels.slot_kernel
-            fits = M <= MAX_DETECTIONS and J <= cand_slot
+        c0 = comp_off[b]
+        J = comp_off[b + 1] - c0
+        d0 = det_off[b]
+        M = det_off[b + 1] - d0
+        now = ue[b]
+        prev = now
+        if has_prev[b] != 0:
+            prev = ue_prev[b]
+        base = b * cand_slot
+        slot = b * max_components + 2 * d0  # phd_kernels.slot_kernel
+        fits = M <= MAX_DETECTIONS
 
-            # 1. per component: prediction, update terms and gate bits (phd_kernels.pair_kernel).
-            # One lane sorts the detections by range first (stable insertion sort, M <= 128) and
-            # tests, per component, only those in a window around its predicted range that holds
-            # every detection the range screen below can pass (~5 of 30 in the service's load)
-            if fits and wp.static(one_lane):
-                for j in range(M):
-                    r = detections[d0 + j][0]
-                    t = int(j)
-                    while t > 0:
-                        if range_sorted[ds + t - 1] <= r:
+        # 1. per component: prediction, update terms and gate bits (phd_kernels.pair_kernel).
+        # One lane sorts the detections by range first (stable insertion sort, M <= 128) and
+        # tests, per component, only those in a window around its predicted range that holds
+        # every detection the range screen below can pass (~5 of 30 in the service's load)
+        if fits and wp.static(one_lane):
+            for j in range(M):
+                r = detections[d0 + j][0]
+                t = int(j)
+                while t > 0:
+                    if range_sorted[d0 + t - 1] <= r:
+                        break
+                    range_sorted[d0 + t] = range_sorted[d0 + t - 1]
+                    range_order[d0 + t] = range_order[d0 + t - 1]
+                    t = t - 1
+                range_sorted[d0 + t] = r
+                range_order[d0 + t] = j
+        if fits:
+            for i in range(lane, J, lanes):
+                k = c0 + i
+                m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
+                h, S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
+                w_pred[k] = survival * weights[k]
+                h_pred[k] = h
+                S_inv[k] = Si
+                log_norm[k] = ln
+                if wp.static(one_lane):
+                    pred_mean[k] = m
+                    pred_cov[k] = P
+                    gain[k] = Kg
+                    post_cov[k] = P_post
+                # d2 >= nu_r^2 / S_rr (the range marginal), so a pair with nu_r^2 above this bound
+                # is outside the gate without its wrapped azimuth; the margin keeps every pair
+                # whose computed d2 could round to <= T_G
+                range_bound = gate_threshold * S[0, 0] * GATE_SCREEN_MARGIN
+                n_gated = int(0)
+                if wp.static(one_lane):
+                    for w in range(GATE_WORDS):
+                        gate_bits[k, w] = wp.uint64(0)
+                    # the window is wider than the screen by far more than rounding can move
+                    # |dr| or h_r -+ half: the screen itself still decides, as below
+                    half = wp.sqrt(range_bound) * f64(1.000001) + wp.abs(h[0]) * f64(1e-12)
+                    lo = int(0)
+                    hi = int(M)
+                    while lo < hi:  # the first sorted range >= h_r - half
+                        mid = (lo + hi) // 2
+                        if range_sorted[d0 + mid] < h[0] - half:
+                            lo = mid + 1
+                        else:
+                            hi = mid
+                    t = lo
+                    while t < M:
+                        if range_sorted[d0 + t] > h[0] + half:
                             break
-                        range_sorted[ds + t] = range_sorted[ds + t - 1]
-                        range_order[ds + t] = range_order[ds + t - 1]
-                        t = t - 1
-                    range_sorted[ds + t] = r
-                    range_order[ds + t] = j
-            if fits:
-                for i in range(lane, J, lanes):
-                    k = c0 + i
-                    sk = cs + i
-                    m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
-                    h, S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
-                    w_pred[sk] = survival * weights[k]
-                    h_pred[sk] = h
-                    S_inv[sk] = Si
-                    log_norm[sk] = ln
-                    if wp.static(one_lane):
-                        pred_mean[sk] = m
-                        pred_cov[sk] = P
-                        gain[sk] = Kg
-                        post_cov[sk] = P_post
-                    # d2 >= nu_r^2 / S_rr (the range marginal), so a pair with nu_r^2 above this
-                    # bound is outside the gate without its wrapped azimuth; the margin keeps every
-                    # pair whose computed d2 could round to <= T_G
-                    range_bound = gate_threshold * S[0, 0] * GATE_SCREEN_MARGIN
-                    n_gated = int(0)
-                    if wp.static(one_lane):
-                        for w in range(GATE_WORDS):
-                            gate_bits[sk, w] = wp.uint64(0)
-                        # the window is wider than the screen by far more than rounding can move
-                        # |dr| or h_r -+ half: the screen itself still decides, as below
-                        half = wp.sqrt(range_bound) * f64(1.000001) + wp.abs(h[0]) * f64(1e-12)
-                        lo = int(0)
-                        hi = int(M)
-                        while lo < hi:  # the first sorted range >= h_r - half
-                            mid = (lo + hi) // 2
-                            if range_sorted[ds + mid] < h[0] - half:
-                                lo = mid + 1
-                            else:
-                                hi = mid
-                        t = lo
-                        while t < M:
-                            if range_sorted[ds + t] > h[0] + half:
-                                break
-                            j = range_order[ds + t]
+                        j = range_order[d0 + t]
+                        if in_gate(detections[d0 + j], h, Si, range_bound, gate_threshold):
+                            word = gate_bits[k, j // 64]
+                            gate_bits[k, j // 64] = word | (ONE << wp.uint64(j % 64))
+                            n_gated = n_gated + 1
+                        t = t + 1
+                else:
+                    for w in range(GATE_WORDS):
+                        bits = wp.uint64(0)
+                        for j in range(64 * w, wp.min(64 * w + 64, M)):
                             if in_gate(detections[d0 + j], h, Si, range_bound, gate_threshold):
-                                word = gate_bits[sk, j // 64]
-                                gate_bits[sk, j // 64] = word | (ONE << wp.uint64(j % 64))
+                                bits = bits | (ONE << wp.uint64(j - 64 * w))
                                 n_gated = n_gated + 1
-                            t = t + 1
-                    else:
-                        for w in range(GATE_WORDS):
-                            bits = wp.uint64(0)
-                            for j in range(64 * w, wp.min(64 * w + 64, M)):
-                                if in_gate(detections[d0 + j], h, Si, range_bound, gate_threshold):
-                                    bits = bits | (ONE << wp.uint64(j - 64 * w))
-                                    n_gated = n_gated + 1
-                            gate_bits[sk, w] = bits
-                    gate_count[sk] = n_gated
-            barrier()
+                        gate_bits[k, w] = bits
+                gate_count[k] = n_gated
+        barrier()
 
-            n_cand = J
-            if fits:
+        n_cand = J
+        if fits:
+            for i in range(J):
+                n_cand = n_cand + gate_count[c0 + i]
+        ok = fits and n_cand <= cand_slot
+        if lane == 0:
+            wp.atomic_max(status, 1, n_cand)
+            if not ok:
+                status[0] = 1
+
+        ok = ok and wp.static(last_stage >= 2)
+        # 2. per detection: lambda_c + sum_i P_D w_i q_ij over the gated i (detection_norm_kernel);
+        # one lane (the CPU) walks the gate bits component-major instead, each word read once and
+        # only the gated pairs visited, adding to each detection's sum in the same order of i
+        if ok and wp.static(one_lane):
+            for j in range(M):
+                denom[d0 + j] = f64(0.0)
+                det_gated[d0 + j] = 0
+            for i in range(J):
+                k = c0 + i
+                if gate_count[k] == 0:
+                    continue
+                for w in range(GATE_WORDS):
+                    bits = gate_bits[k, w]
+                    while bits != wp.uint64(0):
+                        j = 64 * w + lowest_bit(bits)
+                        denom[d0 + j] = denom[d0 + j] + detected_mass(
+                            detections[d0 + j], h_pred[k], S_inv[k], log_norm[k], w_pred[k],
+                            detection_probability,
+                        )  # fmt: skip
+                        det_gated[d0 + j] = 1
+                        bits = bits & (bits - ONE)
+            for j in range(M):
+                denom[d0 + j] = clutter + denom[d0 + j]
+        elif ok:
+            for j in range(lane, M, lanes):
+                z = detections[d0 + j]
+                s = f64(0.0)
+                g = int(0)
                 for i in range(J):
-                    n_cand = n_cand + gate_count[cs + i]
-            ok = fits and n_cand <= cand_slot
-            if lane == 0:
-                wp.atomic_max(status, 1, n_cand)
-                if not ok:
-                    status[0] = 1
-
-            ok = ok and wp.static(last_stage >= 2)
-            # 2. per detection: lambda_c + sum_i P_D w_i q_ij over the gated i
-            # (detection_norm_kernel); one lane (the CPU) walks the gate bits component-major
-            # instead, each word read once and only the gated pairs visited, adding to each
-            # detection's sum in the same order of i
-            if ok and wp.static(one_lane):
-                for j in range(M):
-                    denom[ds + j] = f64(0.0)
-                    det_gated[d0 + j] = 0
-                for i in range(J):
-                    sk = cs + i
-                    if gate_count[sk] == 0:
-                        continue
-                    for w in range(GATE_WORDS):
-                        bits = gate_bits[sk, w]
-                        while bits != wp.uint64(0):
-                            j = 64 * w + lowest_bit(bits)
-                            denom[ds + j] = denom[ds + j] + detected_mass(
-                                detections[d0 + j], h_pred[sk], S_inv[sk], log_norm[sk], w_pred[sk],
-                                detection_probability,
-                            )  # fmt: skip
-                            det_gated[d0 + j] = 1
-                            bits = bits & (bits - ONE)
-                for j in range(M):
-                    denom[ds + j] = clutter + denom[ds + j]
-            elif ok:
-                for j in range(lane, M, lanes):
-                    z = detections[d0 + j]
-                    s = f64(0.0)
-                    g = int(0)
-                    for i in range(J):
-                        sk = cs + i
-                        if bit_set(gate_bits[sk, j // 64], j):
-                            s = s + detected_mass(
-                                z, h_pred[sk], S_inv[sk], log_norm[sk], w_pred[sk],
-                                detection_probability,
-                            )  # fmt: skip
-                            g = 1
-                    denom[ds + j] = clutter + s
-                    det_gated[d0 + j] = g
-            barrier()
-
-            ok = ok and wp.static(last_stage >= 3)
-            # 3. per component: the missed copy, then the gated pairs' posteriors (missed_kernel,
-            # detected_kernel); several lanes recompute the terms rather than store them (one
-            # lane reads stage 1's back: no memory traffic to save there). A component's first
-            # pair row is J + the gated pairs of the components before it: a running sum for one
-            # lane, a sum per component for several (so in the stages below: cap rows, birth
-            # ranks)
-            if ok:
-                pairs_before = int(0)
-                for i in range(lane, J, lanes):
                     k = c0 + i
-                    sk = cs + i
-                    first_pair = pairs_before
-                    if wp.static(one_lane):
-                        pairs_before = pairs_before + gate_count[sk]
-                    else:
-                        for e in range(i):
-                            first_pair = first_pair + gate_count[cs + e]
-                    m = vec2d()
-                    P = mat22d()
-                    if wp.static(one_lane):
-                        m = pred_mean[sk]
-                        P = pred_cov[sk]
-                    else:
-                        m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
-                    wi = w_pred[sk]
-                    pos = base + i
-                    cw[pos] = (f64(1.0) - detection_probability) * wi
-                    cm[pos] = m
-                    cP[pos] = P
-                    cP_inv[pos] = inverse22(P)
-                    ctype[pos] = types[k]
-                    cbid[pos] = birth_ids[k]
-                    if gate_count[sk] == 0:
-                        continue
-                    h = h_pred[sk]
-                    Si = S_inv[sk]
-                    ln = log_norm[sk]
-                    Kg = mat22d()
-                    P_post = mat22d()
-                    if wp.static(one_lane):
-                        Kg = gain[sk]
-                        P_post = post_cov[sk]
-                    else:
-                        h, _S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
-                    pos = base + J + first_pair
-                    P_post_inv = inverse22(P_post)
-                    for w in range(GATE_WORDS):
-                        bits = gate_bits[sk, w]
-                        while bits != wp.uint64(0):  # the gated detections j, ascending
-                            j = 64 * w + lowest_bit(bits)
-                            nu = innovation(detections[d0 + j], h)
-                            q = wp.exp(ln - f64(0.5) * mahalanobis2(nu, Si))
-                            cw[pos] = detection_probability * wi * q / denom[ds + j]
-                            cm[pos] = posterior_mean(m, Kg, nu)
-                            cP[pos] = P_post
-                            cP_inv[pos] = P_post_inv
-                            ctype[pos] = types[k]
-                            cbid[pos] = birth_ids[k]
-                            pos = pos + 1
-                            bits = bits & (bits - ONE)
-            barrier()
-
-            ok = ok and wp.static(last_stage >= 4)
-            # 4. prune and sort by weight, stable, descending (prune_rank_kernel): sorted_cand holds
-            # candidate rows; one lane (the CPU) merge-sorts, O(n log n), several lanes rank in
-            # parallel, O(n) each
-            end = base + n_cand
-            n = int(0)
-            if ok and wp.static(one_lane):
-                n = sort_by_weight(cw, base, end, prune_threshold, sorted_cand, heads)
-            elif ok:
-                for e in range(base, end):
-                    if cw[e] >= prune_threshold:
-                        n = n + 1
-                for k in range(base + lane, end, lanes):
-                    if cw[k] >= prune_threshold:
-                        rank, _n = weight_rank(cw, base, end, k, prune_threshold)
-                        sorted_cand[base + rank] = k
-            barrier()
-
-            ok = ok and wp.static(last_stage >= 5)
-            # 5. the heads and their member rows (merge_rows_kernel, merge_heads_kernel) in one
-            # greedy pass: by one lane alone (the CPU), or by all lanes voting on a head's gate
-            # tests
-            n_words = (n + 63) // 64  # words past the last candidate stay unread
-            if ok and wp.static(one_lane):
-                n_heads[b] = greedy_heads(
-                    sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members,
-                    heads,
-                )  # fmt: skip
-            elif ok:
-                nh_lanes = ballot_greedy_heads(
-                    sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members,
-                    heads, lane, lanes,
-                )  # fmt: skip
-                if lane == 0:
-                    n_heads[b] = nh_lanes
-            barrier()
-
-            ok = ok and wp.static(last_stage >= 6)
-            # 6. per cluster: moment matching (merge_clusters_kernel), the cap, the write
-            nh = int(0)
-            if ok:
-                nh = n_heads[b]
-                for hc in range(lane, nh, lanes):
-                    a = heads[base + hc]
-                    if nh == n:
-                        ii = sorted_cand[base + a]
-                        sw[base + hc] = cw[ii]
-                        sm[base + hc] = cm[ii]
-                        sP[base + hc] = cP[ii]
-                    else:
-                        wsum, mu, P = cluster_moments(
-                            members, base + a, sorted_cand, base, a, n, cw, cm, cP
+                    if bit_set(gate_bits[k, j // 64], j):
+                        s = s + detected_mass(
+                            z, h_pred[k], S_inv[k], log_norm[k], w_pred[k], detection_probability
                         )
-                        sw[base + hc] = wsum
-                        sm[base + hc] = mu
-                        sP[base + hc] = P
-            barrier()
-            if ok:  # cap_keep_kernel
-                for hc in range(lane, nh, lanes):
-                    keep[base + hc] = cap_keep(sw, base, nh, hc, max_components)
-            barrier()
-            post = wp.min(nh, max_components)
-            if ok:  # cap_write_kernel
-                kept_before = int(0)
-                for hc in range(lane, nh, lanes):
-                    if keep[base + hc] != 0:
-                        dst = slot + kept_before
-                        if wp.static(one_lane):
-                            kept_before = kept_before + 1
-                        else:
-                            for e in range(hc):
-                                dst = dst + keep[base + e]
-                        first = sorted_cand[base + heads[base + hc]]
-                        ow[dst] = sw[base + hc]
-                        om[dst] = sm[base + hc]
-                        oP[dst] = sP[base + hc]
-                        otype[dst] = ctype[first]
-                        obid[dst] = cbid[first]
-            ok = ok and wp.static(last_stage >= 7)
-            if ok:
-                # 7. per detection: births of the ungated ones after the posterior (births_kernel)
-                n_birth = int(0)
-                for j in range(M):
-                    if det_gated[d0 + j] == 0:
-                        n_birth = n_birth + 1
-                bid0 = next_birth_id[b]
-                births_before = int(0)
-                for j in range(lane, M, lanes):
-                    if det_gated[d0 + j] == 0:
-                        rank = births_before
-                        if wp.static(one_lane):
-                            births_before = births_before + 1
-                        else:
-                            for e in range(j):
-                                if det_gated[d0 + e] == 0:
-                                    rank = rank + 1
-                        m, P = birth_component(detections[d0 + j], now, noise)
-                        for birth_type in range(2):  # scatterer copies (0), then reflectors (1)
-                            dst_b = slot + post + birth_type * n_birth + rank
-                            ow[dst_b] = birth_weight
-                            om[dst_b] = m
-                            oP[dst_b] = P
-                            otype[dst_b] = birth_type
-                            obid[dst_b] = bid0 + wp.int64(rank)
-                if lane == 0:
-                    post_count[b] = post
-                    birth_count[b] = n_birth
-                    total_count[b] = post + 2 * n_birth
-                    next_birth_out[b] = bid0 + wp.int64(n_birth)
-            if wp.static(last_stage < 7) and lane == 0:  # a probe: every UE empty
-                post_count[b] = 0
-                birth_count[b] = 0
-                total_count[b] = 0
-                next_birth_out[b] = next_birth_id[b]
+                        g = 1
+                denom[d0 + j] = clutter + s
+                det_gated[d0 + j] = g
+        barrier()
+
+        ok = ok and wp.static(last_stage >= 3)
+        # 3. per component: the missed copy, then the gated pairs' posteriors (missed_kernel,
+        # detected_kernel); several lanes recompute the terms rather than store them (one lane reads
+        # stage 1's back: no memory traffic to save there). A component's first pair
+        # row is J + the gated pairs of the components before it: a running sum for one lane, a
+        # sum per component for several (so in the stages below: cap rows, birth ranks)
+        if ok:
+            pairs_before = int(0)
+            for i in range(lane, J, lanes):
+                k = c0 + i
+                first_pair = pairs_before
+                if wp.static(one_lane):
+                    pairs_before = pairs_before + gate_count[k]
+                else:
+                    for e in range(i):
+                        first_pair = first_pair + gate_count[c0 + e]
+                m = vec2d()
+                P = mat22d()
+                if wp.static(one_lane):
+                    m = pred_mean[k]
+                    P = pred_cov[k]
+                else:
+                    m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
+                wi = w_pred[k]
+                pos = base + i
+                cw[pos] = (f64(1.0) - detection_probability) * wi
+                cm[pos] = m
+                cP[pos] = P
+                cP_inv[pos] = inverse22(P)
+                ctype[pos] = types[k]
+                cbid[pos] = birth_ids[k]
+                if gate_count[k] == 0:
+                    continue
+                h = h_pred[k]
+                Si = S_inv[k]
+                ln = log_norm[k]
+                Kg = mat22d()
+                P_post = mat22d()
+                if wp.static(one_lane):
+                    Kg = gain[k]
+                    P_post = post_cov[k]
+                else:
+                    h, _S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
+                pos = base + J + first_pair
+                P_post_inv = inverse22(P_post)
+                for w in range(GATE_WORDS):
+                    bits = gate_bits[k, w]
+                    while bits != wp.uint64(0):  # the gated detections j, ascending
+                        j = 64 * w + lowest_bit(bits)
+                        nu = innovation(detections[d0 + j], h)
+                        q = wp.exp(ln - f64(0.5) * mahalanobis2(nu, Si))
+                        cw[pos] = detection_probability * wi * q / denom[d0 + j]
+                        cm[pos] = posterior_mean(m, Kg, nu)
+                        cP[pos] = P_post
+                        cP_inv[pos] = P_post_inv
+                        ctype[pos] = types[k]
+                        cbid[pos] = birth_ids[k]
+                        pos = pos + 1
+                        bits = bits & (bits - ONE)
+        barrier()
+
+        ok = ok and wp.static(last_stage >= 4)
+        # 4. prune and sort by weight, stable, descending (prune_rank_kernel): sorted_cand holds
+        # candidate rows; one lane (the CPU) merge-sorts, O(n log n), several lanes rank in
+        # parallel, O(n) each
+        end = base + n_cand
+        n = int(0)
+        if ok and wp.static(one_lane):
+            n = sort_by_weight(cw, base, end, prune_threshold, sorted_cand, heads)
+        elif ok:
+            for e in range(base, end):
+                if cw[e] >= prune_threshold:
+                    n = n + 1
+            for k in range(base + lane, end, lanes):
+                if cw[k] >= prune_threshold:
+                    rank, _n = weight_rank(cw, base, end, k, prune_threshold)
+                    sorted_cand[base + rank] = k
+        barrier()
+
+        ok = ok and wp.static(last_stage >= 5)
+        # 5. the heads and their member rows (merge_rows_kernel, merge_heads_kernel) in one greedy
+        # pass: by one lane alone (the CPU), or by all lanes voting on a head's gate tests
+        n_words = (n + 63) // 64  # words past the last candidate stay unread
+        if ok and wp.static(one_lane):
+            n_heads[b] = greedy_heads(
+                sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members, heads
+            )
+        elif ok:
+            nh_lanes = ballot_greedy_heads(
+                sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members,
+                heads, lane, lanes,
+            )  # fmt: skip
+            if lane == 0:
+                n_heads[b] = nh_lanes
+        barrier()
+
+        ok = ok and wp.static(last_stage >= 6)
+        # 6. per cluster: moment matching (merge_clusters_kernel), the cap, the write
+        nh = int(0)
+        if ok:
+            nh = n_heads[b]
+            for hc in range(lane, nh, lanes):
+                a = heads[base + hc]
+                if nh == n:
+                    ii = sorted_cand[base + a]
+                    sw[base + hc] = cw[ii]
+                    sm[base + hc] = cm[ii]
+                    sP[base + hc] = cP[ii]
+                else:
+                    wsum, mu, P = cluster_moments(
+                        members, base + a, sorted_cand, base, a, n, cw, cm, cP
+                    )
+                    sw[base + hc] = wsum
+                    sm[base + hc] = mu
+                    sP[base + hc] = P
+        barrier()
+        if ok:  # cap_keep_kernel
+            for hc in range(lane, nh, lanes):
+                keep[base + hc] = cap_keep(sw, base, nh, hc, max_components)
+        barrier()
+        post = wp.min(nh, max_components)
+        if ok:  # cap_write_kernel
+            kept_before = int(0)
+            for hc in range(lane, nh, lanes):
+                if keep[base + hc] != 0:
+                    dst = slot + kept_before
+                    if wp.static(one_lane):
+                        kept_before = kept_before + 1
+                    else:
+                        for e in range(hc):
+                            dst = dst + keep[base + e]
+                    first = sorted_cand[base + heads[base + hc]]
+                    ow[dst] = sw[base + hc]
+                    om[dst] = sm[base + hc]
+                    oP[dst] = sP[base + hc]
+                    otype[dst] = ctype[first]
+                    obid[dst] = cbid[first]
+        ok = ok and wp.static(last_stage >= 7)
+        if ok:
+            # 7. per detection: births of the ungated ones after the posterior (births_kernel)
+            n_birth = int(0)
+            for j in range(M):
+                if det_gated[d0 + j] == 0:
+                    n_birth = n_birth + 1
+            bid0 = next_birth_id[b]
+            births_before = int(0)
+            for j in range(lane, M, lanes):
+                if det_gated[d0 + j] == 0:
+                    rank = births_before
+                    if wp.static(one_lane):
+                        births_before = births_before + 1
+                    else:
+                        for e in range(j):
+                            if det_gated[d0 + e] == 0:
+                                rank = rank + 1
+                    m, P = birth_component(detections[d0 + j], now, noise)
+                    for blk in range(2):
+                        dst_b = slot + post + blk * n_birth + rank
+                        ow[dst_b] = birth_weight
+                        om[dst_b] = m
+                        oP[dst_b] = P
+                        otype[dst_b] = blk
+                        obid[dst_b] = bid0 + wp.int64(rank)
+            if lane == 0:
+                post_count[b] = post
+                birth_count[b] = n_birth
+                total_count[b] = post + 2 * n_birth
+                next_birth_out[b] = bid0 + wp.int64(n_birth)
+        if wp.static(last_stage < 7) and lane == 0:  # a probe: every UE empty
+            post_count[b] = 0
+            birth_count[b] = 0
+            total_count[b] = 0
+            next_birth_out[b] = next_birth_id[b]
 
     return fused_step_kernel
 
