@@ -734,8 +734,6 @@ def launch_fused_step(
     ]  # fmt: skip
     if B == 0:
         return
-    if block_dim > 32 or 32 % block_dim:
-        raise ValueError(f"block_dim: {block_dim} lanes are not one warp's (1, 2, 4, ..., 32)")
     kernel = F.fused_step_kernel_one_lane if block_dim == 1 else F.fused_step_kernel
     if wp.get_device(scratch.device).is_cpu:
         # the recorded launch saves ~0.2 ms of packing per CPU step; on an H200 it made no

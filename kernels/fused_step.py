@@ -11,9 +11,8 @@ stages:
 2. lanes over detections j: denominator lambda_c + sum_i P_D w_i q_ij (gated i, in order);
 3. lanes over components: the missed copy, then the posterior of each gated pair (row-major);
 4. lanes over candidates: prune and rank by weight (stable, descending; one lane sorts);
-5. the greedy merge: in weight order, a candidate not absorbed by an earlier head is a head,
-   gated only against the later candidates not yet absorbed; several lanes test those
-   candidates of a head at once and vote (one warp: at most 32 lanes);
+5. lanes over (candidate, 64-bit word): the merge-gate bit rows; one lane picks the heads (one
+   lane alone: both in one greedy pass, gating a head only against the unabsorbed);
 6. lanes over clusters: moment matching, the cap, the write to UE b's padded output slot;
 7. lanes over detections: births of the ungated detections after the posterior.
 
@@ -36,7 +35,6 @@ import warp as wp
 from radarmap.kernels.phd_kernels import (
     MERGE_WORDS,
     ONE,
-    MergeWords,
     advance_ue,
     birth_component,
     bit_set,
@@ -51,8 +49,9 @@ from radarmap.kernels.phd_kernels import (
     lowest_bit,
     mahalanobis2,
     mat22d,
-    merge_distance2,
+    merge_row_word,
     overflowed,
+    pick_heads,
     posterior_mean,
     predict_component,
     sort_by_weight,
@@ -78,27 +77,6 @@ CUDA_MAX_REGISTERS = 72
 def barrier(): ...
 
 
-# A warp vote: bit l of the result is lane l's ``pred != 0``, for a block of one warp (at most
-# 32 lanes, every one of which must reach the call). On the CPU, where the lanes are fibers of
-# one thread taking turns at barriers (warp.config.enable_cpu_blocks), the votes pass through a
-# static array: CPU launches of the fused kernel are serialised (batch.launch_fused_step).
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-return __ballot_sync(blockDim.x >= 32 ? 0xffffffffu : (1u << blockDim.x) - 1u, pred);
-#else
-static int votes[32];
-WP_TILE_SYNC();
-votes[WP_TILE_THREAD_IDX] = pred;
-WP_TILE_SYNC();
-unsigned int mask = 0;
-for (int l = 0; l < WP_TILE_BLOCK_DIM; ++l)
-    mask |= (unsigned int)(votes[l] != 0) << l;
-return mask;
-#endif
-""")
-def lane_ballot(pred: int) -> wp.uint32: ...
-
-
 @wp.func
 def in_gate(z: vec2d, h: vec2d, S_inv: mat22d, range_bound: f64, gate_threshold: f64) -> bool:
     """Whether detection z falls in the gate of the component with predicted measurement h:
@@ -116,65 +94,6 @@ def detected_mass(
     """P_D w q(z) of one gated pair, a term of the detection's denominator (stage 2)."""
     d2 = mahalanobis2(innovation(z, h), S_inv)
     return detection_probability * w * wp.exp(log_norm - f64(0.5) * d2)
-
-
-@wp.func
-def ballot_greedy_heads(
-    sorted_cand: wp.array(dtype=i32),
-    base: int,
-    n: int,
-    n_words: int,
-    cm: wp.array(dtype=vec2d),
-    cP_inv: wp.array(dtype=mat22d),
-    ctype: wp.array(dtype=i32),
-    merge_threshold: f64,
-    rows: wp.array2d(dtype=wp.uint64),
-    heads: wp.array(dtype=i32),
-    lane: int,
-    lanes: int,
-) -> int:
-    """phd_kernels.greedy_heads by ``lanes`` lanes of one warp (a power of two <= 32), each
-    returning the number of heads: for head a, lane l tests sorted positions lo + l for each
-    lo in steps of ``lanes`` after a, and one vote gives the ``lanes`` bits of a's member row
-    (the later unabsorbed candidates of a's type with (m_c - m_a)^T P_c^-1 (m_c - m_a) <= U).
-    The next head is the first unabsorbed position after a. Every lane holds the absorbed
-    set; lane 0 writes heads[base + h] and the rows' words from a's. Every lane must call it:
-    the votes need them all (O(heads x n / lanes) gate tests per lane)."""
-    absorbed = MergeWords()
-    h = int(0)
-    a = int(0)
-    while a < n:
-        if lane == 0:
-            heads[base + h] = a
-        h = h + 1
-        head = sorted_cand[base + a]
-        mj = cm[head]
-        tj = ctype[head]
-        for w in range(a // 64, n_words):
-            bits = wp.uint64(0)
-            for lo in range(64 * w, wp.min(64 * w + 64, n), lanes):
-                if lo + lanes > a + 1:  # a lane's position is after a (the same for all lanes)
-                    c = lo + lane
-                    hit = int(0)
-                    if c > a and c < n and not bit_set(absorbed[w], c):
-                        ii = sorted_cand[base + c]
-                        if ctype[ii] == tj:
-                            if merge_distance2(cm[ii] - mj, cP_inv[ii]) <= merge_threshold:
-                                hit = 1
-                    bits = bits | (wp.uint64(lane_ballot(hit)) << wp.uint64(lo - 64 * w))
-            if lane == 0:
-                rows[base + a, w] = bits
-            absorbed[w] = absorbed[w] | bits
-        nxt = n
-        for w in range(a // 64, n_words):
-            free = ~absorbed[w]
-            if w == a // 64:
-                at = ONE << wp.uint64(a % 64)
-                free = free & ~(at | (at - ONE))  # positions up to a are done
-            if free != wp.uint64(0) and nxt == n:
-                nxt = wp.min(64 * w + lowest_bit(free), n)
-        a = nxt
-    return h
 
 
 def _make_fused_step_kernel(
@@ -482,20 +401,23 @@ def _make_fused_step_kernel(
         barrier()
 
         ok = ok and wp.static(last_stage >= 5)
-        # 5. the heads and their member rows (merge_rows_kernel, merge_heads_kernel) in one greedy
-        # pass: by one lane alone (the CPU), or by all lanes voting on a head's gate tests
+        # 5. merge-gate bit rows per (sorted position, word) (merge_rows_kernel), then the heads
+        # (merge_heads_kernel) by one lane; one lane alone (the CPU) does both in one greedy pass
         n_words = (n + 63) // 64  # words past the last candidate stay unread
         if ok and wp.static(one_lane):
             n_heads[b] = greedy_heads(
                 sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members, heads
             )
         elif ok:
-            nh_lanes = ballot_greedy_heads(
-                sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members,
-                heads, lane, lanes,
-            )  # fmt: skip
-            if lane == 0:
-                n_heads[b] = nh_lanes
+            for t in range(lane, n * n_words, lanes):
+                a = t // n_words
+                w = t % n_words
+                members[base + a, w] = merge_row_word(
+                    sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, wp.uint64(0)
+                )
+        barrier()
+        if ok and wp.static(not one_lane) and lane == 0:
+            n_heads[b] = pick_heads(members, base, n, n_words, heads)
         barrier()
 
         ok = ok and wp.static(last_stage >= 6)
