@@ -191,32 +191,10 @@ def step_device_ms(
     return dict(sorted(per_kernel.items(), key=lambda kv: -kv[1]))
 
 
-def kernel_times(device: str, block_dims=(1, 32, 64)) -> dict[int, dict[str, float]]:
-    """:func:`step_device_ms` of one fused B = 10 000 step by lanes per UE (1: the one-lane
-    kernel, a thread per UE)."""
+def kernel_times(device: str, block_dims=(32, 64)) -> dict[int, dict[str, float]]:
+    """:func:`step_device_ms` of one fused B = 10 000 step by lanes per UE."""
     states, args = dense_10k_args(device)
     return {bd: step_device_ms(states, args, device, bd) for bd in block_dims}
-
-
-def one_lane_threads_sweep(
-    device: str, repeats: int, threads: tuple[int, ...] = (32, 64, 128, 256)
-) -> dict[int, float]:
-    """Device milliseconds of the one-lane fused kernel (a thread per UE) in one B = 10 000
-    step by its threads per block (``fused_step.ONE_LANE_THREADS_CUDA``, replaced for the
-    run), medians of ``repeats``."""
-    states, args = dense_10k_args(device)
-    default = fused_step.ONE_LANE_THREADS_CUDA
-    out = {}
-    try:
-        for n in threads:
-            fused_step.ONE_LANE_THREADS_CUDA = n
-            runs = [step_device_ms(states, args, device, 1) for _ in range(repeats)]
-            out[n] = statistics.median(
-                next(v for k, v in r.items() if "fused_step" in k) for r in runs
-            )
-    finally:
-        fused_step.ONE_LANE_THREADS_CUDA = default
-    return out
 
 
 @contextlib.contextmanager
@@ -287,11 +265,10 @@ def host_overhead(device: str, repeats: int) -> float:
     return median_time(lambda b: b.step(ue, off, z), batch0.copy, repeats, device)
 
 
-def check_against_numpy(device: str, block_dim: int | None = None) -> dict:
+def check_against_numpy(device: str) -> dict:
     """The Warp stepper on ``device`` against the numpy reference, step by step from the same
     state (chained steps amplify rounding): the 10 steps of a 300-UE corridor walk and one
-    dense B = 2000, J = 50, M = 30 step, each by the fused (``block_dim`` lanes per UE; None:
-    the device's default) and by the multi-launch step.
+    dense B = 2000, J = 50, M = 30 step, each by the fused and by the multi-launch step.
     ``ok``: equal component counts, weights and means within the kernel tests' tolerance
     (rtol 1e-9, atol 1e-12)."""
     config = PhdConfig()
@@ -315,9 +292,7 @@ def check_against_numpy(device: str, block_dim: int | None = None) -> dict:
     walk = synthetic.corridor_walk(300, 10, seed=3)
     ref = [FilterState() for _ in range(300)]
     numpy_stepper = NumpyBatchStepper(config)
-    warp_steppers = [
-        kb.WarpBatchStepper(config, device, fused=f, block_dim=block_dim) for f in (True, False)
-    ]
+    warp_steppers = [kb.WarpBatchStepper(config, device, fused=f) for f in (True, False)]
     for ue, dets in walk:
         gots = [copy.deepcopy(ref) for _ in warp_steppers]
         numpy_stepper.step(ref, ue, dets)
@@ -329,7 +304,7 @@ def check_against_numpy(device: str, block_dim: int | None = None) -> dict:
     numpy_stepper.step(ref, ue, dets)
     for fused in (True, False):
         got = copy.deepcopy(states)
-        kb.WarpBatchStepper(config, device, fused=fused, block_dim=block_dim).step(got, ue, dets)
+        kb.WarpBatchStepper(config, device, fused=fused).step(got, ue, dets)
         compare(ref, got)
     return {"ok": ok, "max_rel_err_above_1e-6": worst}
 
@@ -365,8 +340,6 @@ def main() -> None:
         for d in extra:
             if args.stage_cut is None:
                 times = kernel_times(d)
-                sweep = one_lane_threads_sweep(d, 3)
-                print(f"{d}: one-lane fused kernel ms by threads per block:", json.dumps(sweep))
             else:
                 times = {32: cut_kernel_times(d, args.stage_cut)}
             print(f"{d}: device ms by kernel, one fused B=10000 step:", json.dumps(times))
@@ -384,7 +357,6 @@ def main() -> None:
         print(json.dumps(row), flush=True)
     warp_devices = ([] if args.skip_cpu else ["cpu"]) + extra
     checks = {d: check_against_numpy(d) for d in extra}
-    checks.update({f"{d} one lane": check_against_numpy(d, block_dim=1) for d in extra})
     for d, c in checks.items():
         print(f"check {d} against numpy: {json.dumps(c)}", flush=True)
     overhead = {d: host_overhead(d, 20) for d in warp_devices}

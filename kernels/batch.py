@@ -740,11 +740,6 @@ def launch_fused_step(
         # measurable difference (bench/RESULTS.md, session 16), so CUDA keeps the plain one
         with _cpu_tile_launch:
             scratch.launch_tiled(kernel, B, inputs, block_dim)
-    elif block_dim == 1:  # a thread per UE, F.ONE_LANE_THREADS_CUDA UEs per block
-        wp.launch(
-            kernel, dim=(B, 1), inputs=inputs, block_dim=F.ONE_LANE_THREADS_CUDA,
-            device=scratch.device,
-        )  # fmt: skip
     else:
         wp.launch_tiled(kernel, dim=[B], inputs=inputs, block_dim=block_dim, device=scratch.device)
 

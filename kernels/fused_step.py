@@ -67,7 +67,6 @@ _GATE_WORDS = 2
 GATE_WORDS = wp.constant(_GATE_WORDS)  # 64-bit gate words per component
 MAX_DETECTIONS = wp.constant(64 * _GATE_WORDS)  # per UE: one gate bit per detection
 GATE_SCREEN_MARGIN = wp.constant(wp.float64(1.0 + 1e-6))  # see stage 1
-ONE_LANE_THREADS_CUDA = 128  # threads per block of the one-lane kernel on CUDA (a UE each)
 BLOCK_DIM_CUDA = 32  # lanes per UE on CUDA: best of 32-256 on an H100 without tiles (dc87a5b)
 # Registers per thread of the several-lane kernel (__maxnreg__): 72 made the B = 10 000 kernel
 # 7 % faster on an H100 than none (128 used) in bench_filter_step's sweep of 48-128
@@ -190,8 +189,6 @@ def _make_fused_step_kernel(
         barrier: a lane with nothing to do in a stage skips its loop, none returns early."""
         b, lane = wp.tid()
         lanes = wp.block_dim()
-        if wp.static(one_lane):  # also launched untiled on CUDA, a thread per UE
-            lanes = 1
         c0 = comp_off[b]
         J = comp_off[b + 1] - c0
         d0 = det_off[b]
@@ -272,8 +269,7 @@ def _make_fused_step_kernel(
                                 n_gated = n_gated + 1
                         gate_bits[k, w] = bits
                 gate_count[k] = n_gated
-        if wp.static(not one_lane):  # one lane: nothing to wait for
-            barrier()
+        barrier()
 
         n_cand = J
         if fits:
@@ -323,8 +319,7 @@ def _make_fused_step_kernel(
                         g = 1
                 denom[d0 + j] = clutter + s
                 det_gated[d0 + j] = g
-        if wp.static(not one_lane):
-            barrier()
+        barrier()
 
         ok = ok and wp.static(last_stage >= 3)
         # 3. per component: the missed copy, then the gated pairs' posteriors (missed_kernel,
@@ -385,8 +380,7 @@ def _make_fused_step_kernel(
                         cbid[pos] = birth_ids[k]
                         pos = pos + 1
                         bits = bits & (bits - ONE)
-        if wp.static(not one_lane):
-            barrier()
+        barrier()
 
         ok = ok and wp.static(last_stage >= 4)
         # 4. prune and sort by weight, stable, descending (prune_rank_kernel): sorted_cand holds
@@ -404,8 +398,7 @@ def _make_fused_step_kernel(
                 if cw[k] >= prune_threshold:
                     rank, _n = weight_rank(cw, base, end, k, prune_threshold)
                     sorted_cand[base + rank] = k
-        if wp.static(not one_lane):
-            barrier()
+        barrier()
 
         ok = ok and wp.static(last_stage >= 5)
         # 5. merge-gate bit rows per (sorted position, word) (merge_rows_kernel), then the heads
@@ -422,12 +415,10 @@ def _make_fused_step_kernel(
                 members[base + a, w] = merge_row_word(
                     sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, wp.uint64(0)
                 )
-        if wp.static(not one_lane):
-            barrier()
+        barrier()
         if ok and wp.static(not one_lane) and lane == 0:
             n_heads[b] = pick_heads(members, base, n, n_words, heads)
-        if wp.static(not one_lane):
-            barrier()
+        barrier()
 
         ok = ok and wp.static(last_stage >= 6)
         # 6. per cluster: moment matching (merge_clusters_kernel), the cap, the write
@@ -448,13 +439,11 @@ def _make_fused_step_kernel(
                     sw[base + hc] = wsum
                     sm[base + hc] = mu
                     sP[base + hc] = P
-        if wp.static(not one_lane):
-            barrier()
+        barrier()
         if ok:  # cap_keep_kernel
             for hc in range(lane, nh, lanes):
                 keep[base + hc] = cap_keep(sw, base, nh, hc, max_components)
-        if wp.static(not one_lane):
-            barrier()
+        barrier()
         post = wp.min(nh, max_components)
         if ok:  # cap_write_kernel
             kept_before = int(0)
