@@ -897,6 +897,8 @@ class DeviceMixtureBatch:
             else _up(np.asarray(host_off, dtype=np.int32), wp.int32, d)
         )
         z = detections if isinstance(detections, wp.array) else _up(detections, wp.vec2d, d)
+        # the kernels read their arrays unchecked (phd_kernels.load): a strided view is copied
+        ue, det_off, z = ue.contiguous(), det_off.contiguous(), z.contiguous()
         if ue.shape[0] != self.num_ues or det_off.shape[0] != self.num_ues + 1:
             raise ValueError("ue_xy and detection_offsets must have one entry per UE")
         stage("upload")

@@ -46,6 +46,7 @@ from radarmap.kernels.phd_kernels import (
     i64,
     innovation,
     inverse22,
+    load,
     lowest_bit,
     mahalanobis2,
     mat22d,
@@ -55,6 +56,7 @@ from radarmap.kernels.phd_kernels import (
     posterior_mean,
     predict_component,
     sort_by_weight,
+    store,
     update_terms,
     vec2d,
     weight_rank,
@@ -189,14 +191,14 @@ def _make_fused_step_kernel(
         barrier: a lane with nothing to do in a stage skips its loop, none returns early."""
         b, lane = wp.tid()
         lanes = wp.block_dim()
-        c0 = comp_off[b]
-        J = comp_off[b + 1] - c0
-        d0 = det_off[b]
-        M = det_off[b + 1] - d0
-        now = ue[b]
+        c0 = load(comp_off, b)
+        J = load(comp_off, b + 1) - c0
+        d0 = load(det_off, b)
+        M = load(det_off, b + 1) - d0
+        now = load(ue, b)
         prev = now
-        if has_prev[b] != 0:
-            prev = ue_prev[b]
+        if load(has_prev, b) != 0:
+            prev = load(ue_prev, b)
         base = b * cand_slot
         slot = b * max_components + 2 * d0  # phd_kernels.slot_kernel
         fits = M <= MAX_DETECTIONS
@@ -207,30 +209,32 @@ def _make_fused_step_kernel(
         # every detection the range screen below can pass (~5 of 30 in the service's load)
         if fits and wp.static(one_lane):
             for j in range(M):
-                r = detections[d0 + j][0]
+                r = load(detections, d0 + j)[0]
                 t = int(j)
                 while t > 0:
-                    if range_sorted[d0 + t - 1] <= r:
+                    if load(range_sorted, d0 + t - 1) <= r:
                         break
-                    range_sorted[d0 + t] = range_sorted[d0 + t - 1]
-                    range_order[d0 + t] = range_order[d0 + t - 1]
+                    store(range_sorted, d0 + t, load(range_sorted, d0 + t - 1))
+                    store(range_order, d0 + t, load(range_order, d0 + t - 1))
                     t = t - 1
-                range_sorted[d0 + t] = r
-                range_order[d0 + t] = j
+                store(range_sorted, d0 + t, r)
+                store(range_order, d0 + t, j)
         if fits:
             for i in range(lane, J, lanes):
                 k = c0 + i
-                m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
+                m, P = predict_component(
+                    load(means, k), load(covs, k), load(types, k), prev, now, exact
+                )
                 h, S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
-                w_pred[k] = survival * weights[k]
-                h_pred[k] = h
-                S_inv[k] = Si
-                log_norm[k] = ln
+                store(w_pred, k, survival * load(weights, k))
+                store(h_pred, k, h)
+                store(S_inv, k, Si)
+                store(log_norm, k, ln)
                 if wp.static(one_lane):
-                    pred_mean[k] = m
-                    pred_cov[k] = P
-                    gain[k] = Kg
-                    post_cov[k] = P_post
+                    store(pred_mean, k, m)
+                    store(pred_cov, k, P)
+                    store(gain, k, Kg)
+                    store(post_cov, k, P_post)
                 # d2 >= nu_r^2 / S_rr (the range marginal), so a pair with nu_r^2 above this bound
                 # is outside the gate without its wrapped azimuth; the margin keeps every pair
                 # whose computed d2 could round to <= T_G
@@ -238,7 +242,7 @@ def _make_fused_step_kernel(
                 n_gated = int(0)
                 if wp.static(one_lane):
                     for w in range(GATE_WORDS):
-                        gate_bits[k, w] = wp.uint64(0)
+                        store(gate_bits, k, w, wp.uint64(0))
                     # the window is wider than the screen by far more than rounding can move
                     # |dr| or h_r -+ half: the screen itself still decides, as below
                     half = wp.sqrt(range_bound) * f64(1.000001) + wp.abs(h[0]) * f64(1e-12)
@@ -246,40 +250,42 @@ def _make_fused_step_kernel(
                     hi = int(M)
                     while lo < hi:  # the first sorted range >= h_r - half
                         mid = (lo + hi) // 2
-                        if range_sorted[d0 + mid] < h[0] - half:
+                        if load(range_sorted, d0 + mid) < h[0] - half:
                             lo = mid + 1
                         else:
                             hi = mid
                     t = lo
                     while t < M:
-                        if range_sorted[d0 + t] > h[0] + half:
+                        if load(range_sorted, d0 + t) > h[0] + half:
                             break
-                        j = range_order[d0 + t]
-                        if in_gate(detections[d0 + j], h, Si, range_bound, gate_threshold):
-                            word = gate_bits[k, j // 64]
-                            gate_bits[k, j // 64] = word | (ONE << wp.uint64(j % 64))
+                        j = load(range_order, d0 + t)
+                        if in_gate(load(detections, d0 + j), h, Si, range_bound, gate_threshold):
+                            word = load(gate_bits, k, j // 64)
+                            store(gate_bits, k, j // 64, word | (ONE << wp.uint64(j % 64)))
                             n_gated = n_gated + 1
                         t = t + 1
                 else:
                     for w in range(GATE_WORDS):
                         bits = wp.uint64(0)
                         for j in range(64 * w, wp.min(64 * w + 64, M)):
-                            if in_gate(detections[d0 + j], h, Si, range_bound, gate_threshold):
+                            if in_gate(
+                                load(detections, d0 + j), h, Si, range_bound, gate_threshold
+                            ):
                                 bits = bits | (ONE << wp.uint64(j - 64 * w))
                                 n_gated = n_gated + 1
-                        gate_bits[k, w] = bits
-                gate_count[k] = n_gated
+                        store(gate_bits, k, w, bits)
+                store(gate_count, k, n_gated)
         barrier()
 
         n_cand = J
         if fits:
             for i in range(J):
-                n_cand = n_cand + gate_count[c0 + i]
+                n_cand = n_cand + load(gate_count, c0 + i)
         ok = fits and n_cand <= cand_slot
         if lane == 0:
             wp.atomic_max(status, 1, n_cand)
             if not ok:
-                status[0] = 1
+                store(status, 0, 1)
 
         ok = ok and wp.static(last_stage >= 2)
         # 2. per detection: lambda_c + sum_i P_D w_i q_ij over the gated i (detection_norm_kernel);
@@ -287,38 +293,44 @@ def _make_fused_step_kernel(
         # only the gated pairs visited, adding to each detection's sum in the same order of i
         if ok and wp.static(one_lane):
             for j in range(M):
-                denom[d0 + j] = f64(0.0)
-                det_gated[d0 + j] = 0
+                store(denom, d0 + j, f64(0.0))
+                store(det_gated, d0 + j, 0)
             for i in range(J):
                 k = c0 + i
-                if gate_count[k] == 0:
+                if load(gate_count, k) == 0:
                     continue
                 for w in range(GATE_WORDS):
-                    bits = gate_bits[k, w]
+                    bits = load(gate_bits, k, w)
                     while bits != wp.uint64(0):
                         j = 64 * w + lowest_bit(bits)
-                        denom[d0 + j] = denom[d0 + j] + detected_mass(
-                            detections[d0 + j], h_pred[k], S_inv[k], log_norm[k], w_pred[k],
-                            detection_probability,
+                        mass = detected_mass(
+                            load(detections, d0 + j), load(h_pred, k), load(S_inv, k),
+                            load(log_norm, k), load(w_pred, k), detection_probability,
                         )  # fmt: skip
-                        det_gated[d0 + j] = 1
+                        store(denom, d0 + j, load(denom, d0 + j) + mass)
+                        store(det_gated, d0 + j, 1)
                         bits = bits & (bits - ONE)
             for j in range(M):
-                denom[d0 + j] = clutter + denom[d0 + j]
+                store(denom, d0 + j, clutter + load(denom, d0 + j))
         elif ok:
             for j in range(lane, M, lanes):
-                z = detections[d0 + j]
+                z = load(detections, d0 + j)
                 s = f64(0.0)
                 g = int(0)
                 for i in range(J):
                     k = c0 + i
-                    if bit_set(gate_bits[k, j // 64], j):
+                    if bit_set(load(gate_bits, k, j // 64), j):
                         s = s + detected_mass(
-                            z, h_pred[k], S_inv[k], log_norm[k], w_pred[k], detection_probability
+                            z,
+                            load(h_pred, k),
+                            load(S_inv, k),
+                            load(log_norm, k),
+                            load(w_pred, k),
+                            detection_probability,
                         )
                         g = 1
-                denom[d0 + j] = clutter + s
-                det_gated[d0 + j] = g
+                store(denom, d0 + j, clutter + s)
+                store(det_gated, d0 + j, g)
         barrier()
 
         ok = ok and wp.static(last_stage >= 3)
@@ -333,51 +345,53 @@ def _make_fused_step_kernel(
                 k = c0 + i
                 first_pair = pairs_before
                 if wp.static(one_lane):
-                    pairs_before = pairs_before + gate_count[k]
+                    pairs_before = pairs_before + load(gate_count, k)
                 else:
                     for e in range(i):
-                        first_pair = first_pair + gate_count[c0 + e]
+                        first_pair = first_pair + load(gate_count, c0 + e)
                 m = vec2d()
                 P = mat22d()
                 if wp.static(one_lane):
-                    m = pred_mean[k]
-                    P = pred_cov[k]
+                    m = load(pred_mean, k)
+                    P = load(pred_cov, k)
                 else:
-                    m, P = predict_component(means[k], covs[k], types[k], prev, now, exact)
-                wi = w_pred[k]
+                    m, P = predict_component(
+                        load(means, k), load(covs, k), load(types, k), prev, now, exact
+                    )
+                wi = load(w_pred, k)
                 pos = base + i
-                cw[pos] = (f64(1.0) - detection_probability) * wi
-                cm[pos] = m
-                cP[pos] = P
-                cP_inv[pos] = inverse22(P)
-                ctype[pos] = types[k]
-                cbid[pos] = birth_ids[k]
-                if gate_count[k] == 0:
+                store(cw, pos, (f64(1.0) - detection_probability) * wi)
+                store(cm, pos, m)
+                store(cP, pos, P)
+                store(cP_inv, pos, inverse22(P))
+                store(ctype, pos, load(types, k))
+                store(cbid, pos, load(birth_ids, k))
+                if load(gate_count, k) == 0:
                     continue
-                h = h_pred[k]
-                Si = S_inv[k]
-                ln = log_norm[k]
+                h = load(h_pred, k)
+                Si = load(S_inv, k)
+                ln = load(log_norm, k)
                 Kg = mat22d()
                 P_post = mat22d()
                 if wp.static(one_lane):
-                    Kg = gain[k]
-                    P_post = post_cov[k]
+                    Kg = load(gain, k)
+                    P_post = load(post_cov, k)
                 else:
                     h, _S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
                 pos = base + J + first_pair
                 P_post_inv = inverse22(P_post)
                 for w in range(GATE_WORDS):
-                    bits = gate_bits[k, w]
+                    bits = load(gate_bits, k, w)
                     while bits != wp.uint64(0):  # the gated detections j, ascending
                         j = 64 * w + lowest_bit(bits)
-                        nu = innovation(detections[d0 + j], h)
+                        nu = innovation(load(detections, d0 + j), h)
                         q = wp.exp(ln - f64(0.5) * mahalanobis2(nu, Si))
-                        cw[pos] = detection_probability * wi * q / denom[d0 + j]
-                        cm[pos] = posterior_mean(m, Kg, nu)
-                        cP[pos] = P_post
-                        cP_inv[pos] = P_post_inv
-                        ctype[pos] = types[k]
-                        cbid[pos] = birth_ids[k]
+                        store(cw, pos, detection_probability * wi * q / load(denom, d0 + j))
+                        store(cm, pos, posterior_mean(m, Kg, nu))
+                        store(cP, pos, P_post)
+                        store(cP_inv, pos, P_post_inv)
+                        store(ctype, pos, load(types, k))
+                        store(cbid, pos, load(birth_ids, k))
                         pos = pos + 1
                         bits = bits & (bits - ONE)
         barrier()
@@ -392,12 +406,12 @@ def _make_fused_step_kernel(
             n = sort_by_weight(cw, base, end, prune_threshold, sorted_cand, heads)
         elif ok:
             for e in range(base, end):
-                if cw[e] >= prune_threshold:
+                if load(cw, e) >= prune_threshold:
                     n = n + 1
             for k in range(base + lane, end, lanes):
-                if cw[k] >= prune_threshold:
+                if load(cw, k) >= prune_threshold:
                     rank, _n = weight_rank(cw, base, end, k, prune_threshold)
-                    sorted_cand[base + rank] = k
+                    store(sorted_cand, base + rank, k)
         barrier()
 
         ok = ok and wp.static(last_stage >= 5)
@@ -405,98 +419,100 @@ def _make_fused_step_kernel(
         # (merge_heads_kernel) by one lane; one lane alone (the CPU) does both in one greedy pass
         n_words = (n + 63) // 64  # words past the last candidate stay unread
         if ok and wp.static(one_lane):
-            n_heads[b] = greedy_heads(
+            nh_one_lane = greedy_heads(
                 sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members, heads
             )
+            store(n_heads, b, nh_one_lane)
         elif ok:
             for t in range(lane, n * n_words, lanes):
                 a = t // n_words
                 w = t % n_words
-                members[base + a, w] = merge_row_word(
+                row_word = merge_row_word(
                     sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, wp.uint64(0)
                 )
+                store(members, base + a, w, row_word)
         barrier()
         if ok and wp.static(not one_lane) and lane == 0:
-            n_heads[b] = pick_heads(members, base, n, n_words, heads)
+            store(n_heads, b, pick_heads(members, base, n, n_words, heads))
         barrier()
 
         ok = ok and wp.static(last_stage >= 6)
         # 6. per cluster: moment matching (merge_clusters_kernel), the cap, the write
         nh = int(0)
         if ok:
-            nh = n_heads[b]
+            nh = load(n_heads, b)
             for hc in range(lane, nh, lanes):
-                a = heads[base + hc]
+                a = load(heads, base + hc)
                 if nh == n:
-                    ii = sorted_cand[base + a]
-                    sw[base + hc] = cw[ii]
-                    sm[base + hc] = cm[ii]
-                    sP[base + hc] = cP[ii]
+                    ii = load(sorted_cand, base + a)
+                    store(sw, base + hc, load(cw, ii))
+                    store(sm, base + hc, load(cm, ii))
+                    store(sP, base + hc, load(cP, ii))
                 else:
                     wsum, mu, P = cluster_moments(
                         members, base + a, sorted_cand, base, a, n, cw, cm, cP
                     )
-                    sw[base + hc] = wsum
-                    sm[base + hc] = mu
-                    sP[base + hc] = P
+                    store(sw, base + hc, wsum)
+                    store(sm, base + hc, mu)
+                    store(sP, base + hc, P)
         barrier()
         if ok:  # cap_keep_kernel
             for hc in range(lane, nh, lanes):
-                keep[base + hc] = cap_keep(sw, base, nh, hc, max_components)
+                store(keep, base + hc, cap_keep(sw, base, nh, hc, max_components))
         barrier()
         post = wp.min(nh, max_components)
         if ok:  # cap_write_kernel
             kept_before = int(0)
             for hc in range(lane, nh, lanes):
-                if keep[base + hc] != 0:
+                if load(keep, base + hc) != 0:
                     dst = slot + kept_before
                     if wp.static(one_lane):
                         kept_before = kept_before + 1
                     else:
                         for e in range(hc):
-                            dst = dst + keep[base + e]
-                    first = sorted_cand[base + heads[base + hc]]
-                    ow[dst] = sw[base + hc]
-                    om[dst] = sm[base + hc]
-                    oP[dst] = sP[base + hc]
-                    otype[dst] = ctype[first]
-                    obid[dst] = cbid[first]
+                            dst = dst + load(keep, base + e)
+                    first = load(sorted_cand, base + load(heads, base + hc))
+                    store(ow, dst, load(sw, base + hc))
+                    store(om, dst, load(sm, base + hc))
+                    store(oP, dst, load(sP, base + hc))
+                    store(otype, dst, load(ctype, first))
+                    store(obid, dst, load(cbid, first))
         ok = ok and wp.static(last_stage >= 7)
         if ok:
             # 7. per detection: births of the ungated ones after the posterior (births_kernel)
             n_birth = int(0)
             for j in range(M):
-                if det_gated[d0 + j] == 0:
+                if load(det_gated, d0 + j) == 0:
                     n_birth = n_birth + 1
-            bid0 = next_birth_id[b]
+            bid0 = load(next_birth_id, b)
             births_before = int(0)
             for j in range(lane, M, lanes):
-                if det_gated[d0 + j] == 0:
+                if load(det_gated, d0 + j) == 0:
                     rank = births_before
                     if wp.static(one_lane):
                         births_before = births_before + 1
                     else:
                         for e in range(j):
-                            if det_gated[d0 + e] == 0:
+                            if load(det_gated, d0 + e) == 0:
                                 rank = rank + 1
-                    m, P = birth_component(detections[d0 + j], now, noise)
+                    m, P = birth_component(load(detections, d0 + j), now, noise)
                     for blk in range(2):
                         dst_b = slot + post + blk * n_birth + rank
-                        ow[dst_b] = birth_weight
-                        om[dst_b] = m
-                        oP[dst_b] = P
-                        otype[dst_b] = blk
-                        obid[dst_b] = bid0 + wp.int64(rank)
+                        store(ow, dst_b, birth_weight)
+                        store(om, dst_b, m)
+                        store(oP, dst_b, P)
+                        store(otype, dst_b, blk)
+                        store(obid, dst_b, bid0 + wp.int64(rank))
             if lane == 0:
-                post_count[b] = post
-                birth_count[b] = n_birth
-                total_count[b] = post + 2 * n_birth
-                next_birth_out[b] = bid0 + wp.int64(n_birth)
+                store(post_count, b, post)
+                store(birth_count, b, n_birth)
+                store(total_count, b, post + 2 * n_birth)
+                store(next_birth_out, b, bid0 + wp.int64(n_birth))
         if wp.static(last_stage < 7) and lane == 0:  # a probe: every UE empty
-            post_count[b] = 0
-            birth_count[b] = 0
-            total_count[b] = 0
-            next_birth_out[b] = next_birth_id[b]
+            store(post_count, b, 0)
+            store(birth_count, b, 0)
+            store(total_count, b, 0)
+            store(next_birth_out, b, load(next_birth_id, b))
 
     return fused_step_kernel
 

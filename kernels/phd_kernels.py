@@ -1,4 +1,4 @@
-# ruff: noqa: UP018, RUF046  (Warp needs int(0) to declare a variable mutated in a dynamic loop)
+# ruff: noqa: UP018, RUF046, F811  (Warp needs int(0) to declare a variable mutated in a dynamic loop; load and store are Warp overloads, one per dtype)
 """Warp kernels of one EK-PHD step over a ragged batch of UEs (float64).
 
 Layout: UE b owns components ``comp_off[b]:comp_off[b+1]``, detections
@@ -28,6 +28,64 @@ i32 = wp.int32
 i64 = wp.int64
 vec2d = wp.vec2d
 mat22d = wp.mat22d
+
+
+# Unchecked element access for the reduction's inner loops and the fused step: ``a.data[i]``
+# of a contiguous array (every array these kernels get is one of ours or made contiguous by
+# batch.DeviceMixtureBatch.step). Warp's own a[i] also folds negative indices and multiplies
+# by the array's runtime stride: ~8 integer instructions per access, a quarter of everything
+# the fused kernel executed on an H100 (ncu SASS counts, bench/RESULTS.md), where this is one.
+# Debug builds' bounds checks do not cover these accesses.
+_LOAD = "return a.data[i];"
+_STORE = "a.data[i] = v;"
+
+
+@wp.func_native(_LOAD)
+def load(a: wp.array(dtype=f64), i: int) -> f64: ...
+
+
+@wp.func_native(_LOAD)
+def load(a: wp.array(dtype=vec2d), i: int) -> vec2d: ...
+
+
+@wp.func_native(_LOAD)
+def load(a: wp.array(dtype=mat22d), i: int) -> mat22d: ...
+
+
+@wp.func_native(_LOAD)
+def load(a: wp.array(dtype=i32), i: int) -> i32: ...
+
+
+@wp.func_native(_LOAD)
+def load(a: wp.array(dtype=i64), i: int) -> i64: ...
+
+
+@wp.func_native("return a.data[i * a.shape[1] + j];")
+def load(a: wp.array2d(dtype=wp.uint64), i: int, j: int) -> wp.uint64: ...
+
+
+@wp.func_native(_STORE)
+def store(a: wp.array(dtype=f64), i: int, v: f64): ...
+
+
+@wp.func_native(_STORE)
+def store(a: wp.array(dtype=vec2d), i: int, v: vec2d): ...
+
+
+@wp.func_native(_STORE)
+def store(a: wp.array(dtype=mat22d), i: int, v: mat22d): ...
+
+
+@wp.func_native(_STORE)
+def store(a: wp.array(dtype=i32), i: int, v: i32): ...
+
+
+@wp.func_native(_STORE)
+def store(a: wp.array(dtype=i64), i: int, v: i64): ...
+
+
+@wp.func_native("a.data[i * a.shape[1] + j] = v;")
+def store(a: wp.array2d(dtype=wp.uint64), i: int, j: int, v: wp.uint64): ...
 
 
 @wp.func
@@ -431,12 +489,12 @@ def merge_runs(
         for t in range(lo, hi):
             left = a < mid
             if left and c < hi:
-                left = not (cw[src[lo0 + c]] > cw[src[lo0 + a]])
+                left = not (load(cw, load(src, lo0 + c)) > load(cw, load(src, lo0 + a)))
             if left:
-                dst[lo0 + t] = src[lo0 + a]
+                store(dst, lo0 + t, load(src, lo0 + a))
                 a = a + 1
             else:
-                dst[lo0 + t] = src[lo0 + c]
+                store(dst, lo0 + t, load(src, lo0 + c))
                 c = c + 1
         lo = hi
 
@@ -456,8 +514,8 @@ def sort_by_weight(
     One thread, O(n log n): a merge sort that alternates between order and spare."""
     n = int(0)
     for k in range(lo, hi):
-        if cw[k] >= threshold:
-            order[lo + n] = k
+        if load(cw, k) >= threshold:
+            store(order, lo + n, k)
             n = n + 1
     width = int(1)
     in_order = int(1)
@@ -470,7 +528,7 @@ def sort_by_weight(
         width = 2 * width
     if in_order == 0:
         for t in range(n):
-            order[lo + t] = spare[lo + t]
+            store(order, lo + t, load(spare, lo + t))
     return n
 
 
@@ -635,11 +693,11 @@ def weight_rank(
 ) -> tuple[int, int]:
     """(rank of candidate k among the candidates lo..hi of weight >= threshold, heavier or as
     heavy and earlier first; their number): the stable sort by weight descending."""
-    wk = cw[k]
+    wk = load(cw, k)
     rank = int(0)
     n = int(0)
     for e in range(lo, hi):
-        we = cw[e]
+        we = load(cw, e)
         if we >= threshold:
             n = n + 1
             if we > wk or (we == wk and e < k):
@@ -690,16 +748,16 @@ def merge_row_word(
     """Word w of sorted candidate a's merge row: bit c - 64 w for each later c < n of a's
     type with (m_c - m_a)^T P_c^-1 (m_c - m_a) <= U (sorted positions from ``base``); the
     candidates whose bit is set in ``skip`` are not tested (their bits stay 0)."""
-    head = sorted_cand[base + a]
-    mj = cm[head]
-    tj = ctype[head]
+    head = load(sorted_cand, base + a)
+    mj = load(cm, head)
+    tj = load(ctype, head)
     lo = 64 * w
     bits = wp.uint64(0)
     for c in range(wp.max(lo, a + 1), wp.min(lo + 64, n)):
         if not bit_set(skip, c):
-            ii = sorted_cand[base + c]
-            if ctype[ii] == tj:
-                if merge_distance2(cm[ii] - mj, cP_inv[ii]) <= merge_threshold:
+            ii = load(sorted_cand, base + c)
+            if load(ctype, ii) == tj:
+                if merge_distance2(load(cm, ii) - mj, load(cP_inv, ii)) <= merge_threshold:
                     bits = bits | (ONE << wp.uint64(c - lo))
     return bits
 
@@ -754,10 +812,10 @@ def pick_heads(
     h = int(0)
     for a in range(n):
         if not bit_set(absorbed[a // 64], a):
-            heads[base + h] = a
+            store(heads, base + h, a)
             for w in range(n_words):
-                r = rows[base + a, w]
-                rows[base + a, w] = r & ~absorbed[w]
+                r = load(rows, base + a, w)
+                store(rows, base + a, w, r & ~absorbed[w])
                 absorbed[w] = absorbed[w] | r
             h = h + 1
     return h
@@ -783,13 +841,13 @@ def greedy_heads(
     h = int(0)
     for a in range(n):
         if not bit_set(absorbed[a // 64], a):
-            heads[base + h] = a
+            store(heads, base + h, a)
             h = h + 1
             for w in range(n_words):
                 bits = merge_row_word(
                     sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, absorbed[w]
                 )
-                rows[base + a, w] = bits
+                store(rows, base + a, w, bits)
                 absorbed[w] = absorbed[w] | bits
     return h
 
@@ -840,26 +898,29 @@ def cluster_moments(
     rows[row]) in weight order, summed as in reduce_kernel: w = sum w_i,
     m = sum w_i m_i / w, P = sum w_i (P_i + (m - m_i)(m - m_i)^T) / w; sorted position c is
     candidate row sorted_cand[base + c] of cw, cm, cP."""
-    head = sorted_cand[base + a]
-    w = f64(0.0) + cw[head]
-    m = vec2d(f64(0.0), f64(0.0)) + cw[head] * cm[head]
+    head = load(sorted_cand, base + a)
+    w_head = load(cw, head)
+    m_head = load(cm, head)
+    w = f64(0.0) + w_head
+    m = vec2d(f64(0.0), f64(0.0)) + w_head * m_head
     n_words = (n + 63) // 64  # a member is a later sorted position c < n
     for word in range(a // 64, n_words):
-        bits = rows[row, word]
+        bits = load(rows, row, word)
         while bits != wp.uint64(0):
-            ii = sorted_cand[base + 64 * word + lowest_bit(bits)]
-            w = w + cw[ii]
-            m = m + cw[ii] * cm[ii]
+            ii = load(sorted_cand, base + 64 * word + lowest_bit(bits))
+            wi = load(cw, ii)
+            w = w + wi
+            m = m + wi * load(cm, ii)
             bits = bits & (bits - ONE)
     m = m / w
-    s = cm[head] - m
-    P = mat22d(f64(0.0), f64(0.0), f64(0.0), f64(0.0)) + cw[head] * (cP[head] + wp.outer(s, s))
+    s = m_head - m
+    P = mat22d(f64(0.0), f64(0.0), f64(0.0), f64(0.0)) + w_head * (load(cP, head) + wp.outer(s, s))
     for word in range(a // 64, n_words):
-        bits = rows[row, word]
+        bits = load(rows, row, word)
         while bits != wp.uint64(0):
-            ii = sorted_cand[base + 64 * word + lowest_bit(bits)]
-            s = cm[ii] - m
-            P = P + cw[ii] * (cP[ii] + wp.outer(s, s))
+            ii = load(sorted_cand, base + 64 * word + lowest_bit(bits))
+            s = load(cm, ii) - m
+            P = P + load(cw, ii) * (load(cP, ii) + wp.outer(s, s))
             bits = bits & (bits - ONE)
     return w, m, P / w
 
@@ -912,9 +973,9 @@ def cap_keep(sw: wp.array(dtype=f64), base: int, nh: int, h: int, max_components
     """1 when cluster h is among the J_max heaviest of its UE's nh (stable), else 0."""
     rank = int(0)
     if nh > max_components:
-        wc = sw[base + h]
+        wc = load(sw, base + h)
         for e in range(nh):
-            we = sw[base + e]
+            we = load(sw, base + e)
             if we > wc or (we == wc and e < h):
                 rank = rank + 1
     return wp.where(rank < max_components, 1, 0)

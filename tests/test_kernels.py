@@ -641,6 +641,30 @@ def test_default_device_and_input_checks() -> None:
         kb.WarpBatchStepper(device=DEVICE).step([FilterState()], np.zeros((2, 2)), [])
 
 
+def test_a_step_reads_strided_device_inputs_as_their_values() -> None:
+    """The kernels read their arrays unchecked and contiguously: detections and UE positions
+    handed over as strided device views (every other row of a larger array, the rows
+    between them garbage) step the UEs as the same values packed would."""
+    states, ue, dets = dense_batch(3, 12, 6, seed=21)
+    det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])]).astype(np.int32)
+    flat = np.concatenate(dets)
+
+    def strided(rows: np.ndarray) -> wp.array:
+        wide = np.full((2 * len(rows), 2), 1e9)
+        wide[::2] = rows
+        return wp.array(wide, dtype=wp.vec2d, device=DEVICE)[::2]
+
+    packed = kb.DeviceMixtureBatch.from_states(states, device=DEVICE)
+    packed.step(ue, det_off, flat)
+    views = kb.DeviceMixtureBatch.from_states(states, device=DEVICE)
+    z_view, ue_view = strided(flat), strided(ue)
+    assert not z_view.is_contiguous and not ue_view.is_contiguous
+    views.step(ue_view, wp.array(det_off, dtype=wp.int32, device=DEVICE), z_view)
+    for a, b in zip(packed.to_states(), views.to_states(), strict=True):
+        same_mixture(a.mixture, b.mixture)
+        np.testing.assert_array_equal(a.ue_xy, b.ue_xy)
+
+
 @wp.kernel
 def _scaled_kernel(
     a: wp.array(dtype=wp.float64), scale: wp.float64, out: wp.array(dtype=wp.float64)
