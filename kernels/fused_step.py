@@ -37,7 +37,6 @@ from radarmap.kernels.phd_kernels import (
     ONE,
     advance_ue,
     birth_component,
-    bit_set,
     cap_keep,
     cluster_moments,
     f64,
@@ -317,17 +316,15 @@ def _make_fused_step_kernel(
                 z = load(detections, d0 + j)
                 s = f64(0.0)
                 g = int(0)
+                j_word = j // 64
+                j_bit = ONE << wp.uint64(j % 64)
                 for i in range(J):
                     k = c0 + i
-                    if bit_set(load(gate_bits, k, j // 64), j):
+                    if (load(gate_bits, k, j_word) & j_bit) != wp.uint64(0):
                         s = s + detected_mass(
-                            z,
-                            load(h_pred, k),
-                            load(S_inv, k),
-                            load(log_norm, k),
-                            load(w_pred, k),
-                            detection_probability,
-                        )
+                            z, load(h_pred, k), load(S_inv, k), load(log_norm, k),
+                            load(w_pred, k), detection_probability,
+                        )  # fmt: skip
                         g = 1
                 store(denom, d0 + j, clutter + s)
                 store(det_gated, d0 + j, g)

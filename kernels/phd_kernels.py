@@ -754,11 +754,12 @@ def merge_row_word(
     lo = 64 * w
     bits = wp.uint64(0)
     for c in range(wp.max(lo, a + 1), wp.min(lo + 64, n)):
-        if not bit_set(skip, c):
+        bit = ONE << wp.uint64(c - lo)
+        if (skip & bit) == wp.uint64(0):
             ii = load(sorted_cand, base + c)
             if load(ctype, ii) == tj:
                 if merge_distance2(load(cm, ii) - mj, load(cP_inv, ii)) <= merge_threshold:
-                    bits = bits | (ONE << wp.uint64(c - lo))
+                    bits = bits | bit
     return bits
 
 
