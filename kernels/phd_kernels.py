@@ -811,14 +811,23 @@ def pick_heads(
     joins the absorbed set. Writes heads[base + h]; returns their number."""
     absorbed = MergeWords()
     h = int(0)
-    for a in range(n):
-        if not bit_set(absorbed[a // 64], a):
+    # the words' loops are unrolled (static bounds), so that every index of ``absorbed`` is a
+    # constant and it stays in registers; the heads of word w are its unabsorbed bits, in order
+    for w in range(wp.static(MERGE_WORDS)):
+        free = ~absorbed[w]
+        while free != wp.uint64(0) and 64 * w < n:
+            a = 64 * w + lowest_bit(free)
+            if a >= n:
+                break
             store(heads, base + h, a)
-            for w in range(n_words):
-                r = load(rows, base + a, w)
-                store(rows, base + a, w, r & ~absorbed[w])
-                absorbed[w] = absorbed[w] | r
             h = h + 1
+            for v in range(wp.static(MERGE_WORDS)):
+                if v < n_words:
+                    r = load(rows, base + a, v)
+                    store(rows, base + a, v, r & ~absorbed[v])
+                    absorbed[v] = absorbed[v] | r
+            at = ONE << wp.uint64(a - 64 * w)
+            free = ~absorbed[w] & ~(at | (at - ONE))  # the unabsorbed after a
     return h
 
 
