@@ -722,6 +722,7 @@ def launch_fused_step(
              ("range_order", wp.int32)),
         scratch.get("gate_bits", n_comp, wp.uint64, F.GATE_WORDS),
         scratch.get("gate_count", n_comp, wp.int32),
+        scratch.get("pair_row", n_comp, wp.int32),
         scratch.get("denom", n_det, wp.float64),
         *per(n_cand, ("cw", wp.float64), ("cm", wp.vec2d), ("cP", wp.mat22d),
              ("cP_inv", wp.mat22d), ("ctype", wp.int32), ("cbid", wp.int64)),

@@ -8,17 +8,22 @@ equal the multi-launch step and the numpy stepper to rounding) and meet at a bar
 stages:
 
 1. lanes over components i: prediction, update terms, gate bits g_ij = d2_ij <= T_G;
-2. lanes over detections j: denominator lambda_c + sum_i P_D w_i q_ij (gated i, in order);
-3. lanes over components: the missed copy, then the posterior of each gated pair (row-major);
+2. lanes over components: each gated pair's mass P_D w_i q_ij into its candidate row
+   (row-major); then lanes over detections j: the denominator lambda_c + the sum of j's
+   masses (gated i, in order);
+3. lanes over components: the missed copy, then the posterior of each gated pair;
 4. lanes over candidates: prune and rank by weight (stable, descending; one lane sorts);
 5. lanes over (candidate, 64-bit word): the merge-gate bit rows; one lane picks the heads (one
    lane alone: both in one greedy pass, gating a head only against the unabsorbed);
 6. lanes over clusters: moment matching, the cap, the write to UE b's padded output slot;
 7. lanes over detections: births of the ungated detections after the posterior.
 
-Only the gated pairs' likelihoods are evaluated (a pair outside the gate adds an exact 0 to
-the denominator) and nothing per pair is stored but one gate bit, so a step reads its inputs,
-writes its outputs and keeps its candidates in per-UE scratch slots of ``CAND_SLOT`` rows.
+Only the gated pairs' likelihoods are evaluated, once each (a pair outside the gate adds an
+exact 0 to the denominator), and nothing per pair is stored but a gate bit and the gated
+pairs' masses in their candidate rows, so a step reads its inputs, writes its outputs and
+keeps its candidates in per-UE scratch slots of ``CAND_SLOT`` rows. Array elements are read
+and written unchecked (phd_kernels.load and store): Warp's checked indexing was a third of
+the kernel's instructions.
 What a stage writes for the next stays in global scratch, read after a barrier (which makes
 it visible to the block's lanes): shared-memory tiles of it (~31 KB per block) limited an
 H100 to 6-7 blocks per SM and made the kernel slower (ncu, bench/RESULTS.md), and on the CPU
@@ -155,6 +160,7 @@ def _make_fused_step_kernel(
         range_order: wp.array(dtype=i32),
         gate_bits: wp.array2d(dtype=wp.uint64),
         gate_count: wp.array(dtype=i32),
+        pair_row: wp.array(dtype=i32),  # the candidate row of the component's first gated pair
         # per-detection scratch (det_off layout)
         denom: wp.array(dtype=f64),
         # per-UE candidate slots: rows b * cand_slot ... (b + 1) * cand_slot
@@ -287,55 +293,11 @@ def _make_fused_step_kernel(
                 store(status, 0, 1)
 
         ok = ok and wp.static(last_stage >= 2)
-        # 2. per detection: lambda_c + sum_i P_D w_i q_ij over the gated i (detection_norm_kernel);
-        # one lane (the CPU) walks the gate bits component-major instead, each word read once and
-        # only the gated pairs visited, adding to each detection's sum in the same order of i
-        if ok and wp.static(one_lane):
-            for j in range(M):
-                store(denom, d0 + j, f64(0.0))
-                store(det_gated, d0 + j, 0)
-            for i in range(J):
-                k = c0 + i
-                if load(gate_count, k) == 0:
-                    continue
-                for w in range(GATE_WORDS):
-                    bits = load(gate_bits, k, w)
-                    while bits != wp.uint64(0):
-                        j = 64 * w + lowest_bit(bits)
-                        mass = detected_mass(
-                            load(detections, d0 + j), load(h_pred, k), load(S_inv, k),
-                            load(log_norm, k), load(w_pred, k), detection_probability,
-                        )  # fmt: skip
-                        store(denom, d0 + j, load(denom, d0 + j) + mass)
-                        store(det_gated, d0 + j, 1)
-                        bits = bits & (bits - ONE)
-            for j in range(M):
-                store(denom, d0 + j, clutter + load(denom, d0 + j))
-        elif ok:
-            for j in range(lane, M, lanes):
-                z = load(detections, d0 + j)
-                s = f64(0.0)
-                g = int(0)
-                j_word = j // 64
-                j_bit = ONE << wp.uint64(j % 64)
-                for i in range(J):
-                    k = c0 + i
-                    if (load(gate_bits, k, j_word) & j_bit) != wp.uint64(0):
-                        s = s + detected_mass(
-                            z, load(h_pred, k), load(S_inv, k), load(log_norm, k),
-                            load(w_pred, k), detection_probability,
-                        )  # fmt: skip
-                        g = 1
-                store(denom, d0 + j, clutter + s)
-                store(det_gated, d0 + j, g)
-        barrier()
-
-        ok = ok and wp.static(last_stage >= 3)
-        # 3. per component: the missed copy, then the gated pairs' posteriors (missed_kernel,
-        # detected_kernel); several lanes recompute the terms rather than store them (one lane reads
-        # stage 1's back: no memory traffic to save there). A component's first pair
-        # row is J + the gated pairs of the components before it: a running sum for one lane, a
-        # sum per component for several (so in the stages below: cap rows, birth ranks)
+        # 2. the gated pairs' masses P_D w_i q_ij (lanes over components), each into its
+        # candidate row: J + the gated pairs of the components before i (a running sum for one
+        # lane, a sum per component for several; so in the stages below: cap rows, birth ranks)
+        # + its rank among i's. Then per detection (detection_norm_kernel): lambda_c + the sum of
+        # its pairs' masses in order of i; one lane (the CPU) walks the pairs component-major
         if ok:
             pairs_before = int(0)
             for i in range(lane, J, lanes):
@@ -346,6 +308,68 @@ def _make_fused_step_kernel(
                 else:
                     for e in range(i):
                         first_pair = first_pair + load(gate_count, c0 + e)
+                pos = base + J + first_pair
+                store(pair_row, k, pos)
+                if load(gate_count, k) == 0:
+                    continue
+                h = load(h_pred, k)
+                Si = load(S_inv, k)
+                ln = load(log_norm, k)
+                wi = load(w_pred, k)
+                for w in range(GATE_WORDS):
+                    bits = load(gate_bits, k, w)
+                    while bits != wp.uint64(0):  # the gated detections j, ascending
+                        j = 64 * w + lowest_bit(bits)
+                        z = load(detections, d0 + j)
+                        store(cw, pos, detected_mass(z, h, Si, ln, wi, detection_probability))
+                        pos = pos + 1
+                        bits = bits & (bits - ONE)
+        if wp.static(not one_lane):
+            barrier()
+        if ok and wp.static(one_lane):
+            for j in range(M):
+                store(denom, d0 + j, f64(0.0))
+                store(det_gated, d0 + j, 0)
+            pos = base + J
+            for i in range(J):
+                k = c0 + i
+                for w in range(GATE_WORDS):
+                    bits = load(gate_bits, k, w)
+                    while bits != wp.uint64(0):
+                        j = 64 * w + lowest_bit(bits)
+                        store(denom, d0 + j, load(denom, d0 + j) + load(cw, pos))
+                        store(det_gated, d0 + j, 1)
+                        pos = pos + 1
+                        bits = bits & (bits - ONE)
+            for j in range(M):
+                store(denom, d0 + j, clutter + load(denom, d0 + j))
+        elif ok:
+            for j in range(lane, M, lanes):
+                s = f64(0.0)
+                g = int(0)
+                j_word = j // 64
+                j_bit = ONE << wp.uint64(j % 64)
+                for i in range(J):
+                    k = c0 + i
+                    word = load(gate_bits, k, j_word)
+                    if (word & j_bit) != wp.uint64(0):
+                        rank = wp.bit_count(word & (j_bit - ONE))  # i's gated pairs before j
+                        for w in range(j_word):
+                            rank = rank + wp.bit_count(load(gate_bits, k, w))
+                        s = s + load(cw, load(pair_row, k) + rank)
+                        g = 1
+                store(denom, d0 + j, clutter + s)
+                store(det_gated, d0 + j, g)
+        barrier()
+
+        ok = ok and wp.static(last_stage >= 3)
+        # 3. per component: the missed copy, then the gated pairs' posteriors (missed_kernel,
+        # detected_kernel): each pair's mass over its detection's denominator. Several lanes
+        # recompute the component's moments rather than store them (one lane reads stage 1's
+        # back): storing them cost more DRAM traffic than it saved (bench/RESULTS.md)
+        if ok:
+            for i in range(lane, J, lanes):
+                k = c0 + i
                 m = vec2d()
                 P = mat22d()
                 if wp.static(one_lane):
@@ -366,24 +390,21 @@ def _make_fused_step_kernel(
                 if load(gate_count, k) == 0:
                     continue
                 h = load(h_pred, k)
-                Si = load(S_inv, k)
-                ln = load(log_norm, k)
                 Kg = mat22d()
                 P_post = mat22d()
                 if wp.static(one_lane):
                     Kg = load(gain, k)
                     P_post = load(post_cov, k)
                 else:
-                    h, _S, Si, Kg, P_post, ln = update_terms(m, P, now, noise)
-                pos = base + J + first_pair
+                    h, _S, _Si, Kg, P_post, _ln = update_terms(m, P, now, noise)
+                pos = load(pair_row, k)
                 P_post_inv = inverse22(P_post)
                 for w in range(GATE_WORDS):
                     bits = load(gate_bits, k, w)
                     while bits != wp.uint64(0):  # the gated detections j, ascending
                         j = 64 * w + lowest_bit(bits)
                         nu = innovation(load(detections, d0 + j), h)
-                        q = wp.exp(ln - f64(0.5) * mahalanobis2(nu, Si))
-                        store(cw, pos, detection_probability * wi * q / load(denom, d0 + j))
+                        store(cw, pos, load(cw, pos) / load(denom, d0 + j))
                         store(cm, pos, posterior_mean(m, Kg, nu))
                         store(cP, pos, P_post)
                         store(cP_inv, pos, P_post_inv)

@@ -33,8 +33,8 @@ mat22d = wp.mat22d
 # Unchecked element access for the reduction's inner loops and the fused step: ``a.data[i]``
 # of a contiguous array (every array these kernels get is one of ours or made contiguous by
 # batch.DeviceMixtureBatch.step). Warp's own a[i] also folds negative indices and multiplies
-# by the array's runtime stride: ~8 integer instructions per access, a quarter of everything
-# the fused kernel executed on an H100 (ncu SASS counts, bench/RESULTS.md), where this is one.
+# by the array's runtime stride: ~8 integer instructions per access where this is one; the
+# fused kernel executed a third fewer instructions without them (H100, bench/RESULTS.md).
 # Debug builds' bounds checks do not cover these accesses.
 _LOAD = "return a.data[i];"
 _STORE = "a.data[i] = v;"
