@@ -731,6 +731,7 @@ def launch_fused_step(
         scratch.get("members", n_cand, wp.uint64, K.MERGE_WORDS),
         scratch.get("heads", n_cand, wp.int32),
         scratch.get("n_heads", B, wp.int32),
+        scratch.get("type_words", B, wp.uint64, K.MERGE_WORDS),
         *writes,
     ]  # fmt: skip
     if B == 0:

@@ -13,7 +13,8 @@ stages:
    masses (gated i, in order);
 3. lanes over components: the missed copy, then the posterior of each gated pair;
 4. lanes over candidates: prune and rank by weight (stable, descending; one lane sorts);
-5. lanes over (candidate, 64-bit word): the merge-gate bit rows; one lane picks the heads (one
+5. lanes over (candidate, 64-bit word): the merge-gate bit rows (tested against the candidates
+   of its own type only); one lane picks the heads (one
    lane alone: both in one greedy pass, gating a head only against the unabsorbed);
 6. lanes over clusters: moment matching, the cap, the write to UE b's padded output slot;
 7. lanes over detections: births of the ungated detections after the posterior.
@@ -40,6 +41,7 @@ import warp as wp
 from radarmap.kernels.phd_kernels import (
     MERGE_WORDS,
     ONE,
+    REFLECTOR,
     advance_ue,
     birth_component,
     cap_keep,
@@ -54,7 +56,7 @@ from radarmap.kernels.phd_kernels import (
     lowest_bit,
     mahalanobis2,
     mat22d,
-    merge_row_word,
+    merge_distance2,
     overflowed,
     pick_heads,
     posterior_mean,
@@ -100,6 +102,48 @@ def detected_mass(
     """P_D w q(z) of one gated pair, a term of the detection's denominator (stage 2)."""
     d2 = mahalanobis2(innovation(z, h), S_inv)
     return detection_probability * w * wp.exp(log_norm - f64(0.5) * d2)
+
+
+@wp.func
+def typed_merge_row_word(
+    sorted_cand: wp.array(dtype=i32),
+    base: int,
+    a: int,
+    w: int,
+    n: int,
+    cm: wp.array(dtype=vec2d),
+    cP_inv: wp.array(dtype=mat22d),
+    ctype: wp.array(dtype=i32),
+    reflector_bits: wp.uint64,
+    merge_threshold: f64,
+) -> wp.uint64:
+    """phd_kernels.merge_row_word (nothing skipped), visiting only the later candidates of word
+    w on a's side of ``reflector_bits`` (the word's positions of type REFLECTOR): about half
+    of them, where merge_row_word visits all. The type test still decides, so a type other
+    than the two gives the same row too."""
+    head = load(sorted_cand, base + a)
+    mj = load(cm, head)
+    tj = load(ctype, head)
+    lo = 64 * w
+    bits = wp.uint64(0)
+    todo = reflector_bits
+    if tj != REFLECTOR:
+        todo = ~reflector_bits
+    if a >= lo + 63:
+        todo = wp.uint64(0)
+    elif a >= lo:
+        at = ONE << wp.uint64(a - lo)
+        todo = todo & ~(at | (at - ONE))  # positions after a
+    if n - lo < 64:
+        todo = todo & ((ONE << wp.uint64(n - lo)) - ONE)  # positions before n
+    while todo != wp.uint64(0):
+        c = lo + lowest_bit(todo)
+        ii = load(sorted_cand, base + c)
+        if load(ctype, ii) == tj:
+            if merge_distance2(load(cm, ii) - mj, load(cP_inv, ii)) <= merge_threshold:
+                bits = bits | (todo & (wp.uint64(0) - todo))
+        todo = todo & (todo - ONE)
+    return bits
 
 
 def _make_fused_step_kernel(
@@ -179,6 +223,7 @@ def _make_fused_step_kernel(
         heads: wp.array(dtype=i32),
         # per-UE scratch
         n_heads: wp.array(dtype=i32),
+        type_words: wp.array2d(dtype=wp.uint64),
         # outputs: [overflow, largest candidate count], per detection, UE b's padded slot, per UE
         status: wp.array(dtype=i32),
         det_gated: wp.array(dtype=i32),
@@ -441,13 +486,23 @@ def _make_fused_step_kernel(
                 sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members, heads
             )
             store(n_heads, b, nh_one_lane)
-        elif ok:
+        if ok and wp.static(not one_lane):  # each word's positions of type REFLECTOR
+            for w in range(lane, n_words, lanes):
+                reflectors = wp.uint64(0)
+                for c in range(64 * w, wp.min(64 * w + 64, n)):
+                    if load(ctype, load(sorted_cand, base + c)) == REFLECTOR:
+                        reflectors = reflectors | (ONE << wp.uint64(c - 64 * w))
+                store(type_words, b, w, reflectors)
+        if wp.static(not one_lane):
+            barrier()
+        if ok and wp.static(not one_lane):
             for t in range(lane, n * n_words, lanes):
                 a = t // n_words
                 w = t % n_words
-                row_word = merge_row_word(
-                    sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, wp.uint64(0)
-                )
+                row_word = typed_merge_row_word(
+                    sorted_cand, base, a, w, n, cm, cP_inv, ctype, load(type_words, b, w),
+                    merge_threshold,
+                )  # fmt: skip
                 store(members, base + a, w, row_word)
         barrier()
         if ok and wp.static(not one_lane) and lane == 0:
