@@ -14,8 +14,8 @@ stages:
 3. lanes over components: the missed copy, then the posterior of each gated pair;
 4. lanes over candidates: prune and rank by weight (stable, descending; one lane sorts);
 5. lanes over (candidate, 64-bit word): the merge-gate bit rows (tested against the candidates
-   of its own type only); one lane picks the heads (one
-   lane alone: both in one greedy pass, gating a head only against the unabsorbed);
+   of its own type only); one lane picks the heads (one lane alone: both in one greedy pass,
+   gating a head only against the unabsorbed);
 6. lanes over clusters: moment matching, the cap, the write to UE b's padded output slot;
 7. lanes over detections: births of the ungated detections after the posterior.
 
@@ -56,7 +56,7 @@ from radarmap.kernels.phd_kernels import (
     lowest_bit,
     mahalanobis2,
     mat22d,
-    merge_distance2,
+    merge_row_word,
     overflowed,
     pick_heads,
     posterior_mean,
@@ -102,48 +102,6 @@ def detected_mass(
     """P_D w q(z) of one gated pair, a term of the detection's denominator (stage 2)."""
     d2 = mahalanobis2(innovation(z, h), S_inv)
     return detection_probability * w * wp.exp(log_norm - f64(0.5) * d2)
-
-
-@wp.func
-def typed_merge_row_word(
-    sorted_cand: wp.array(dtype=i32),
-    base: int,
-    a: int,
-    w: int,
-    n: int,
-    cm: wp.array(dtype=vec2d),
-    cP_inv: wp.array(dtype=mat22d),
-    ctype: wp.array(dtype=i32),
-    reflector_bits: wp.uint64,
-    merge_threshold: f64,
-) -> wp.uint64:
-    """phd_kernels.merge_row_word (nothing skipped), visiting only the later candidates of word
-    w on a's side of ``reflector_bits`` (the word's positions of type REFLECTOR): about half
-    of them, where merge_row_word visits all. The type test still decides, so a type other
-    than the two gives the same row too."""
-    head = load(sorted_cand, base + a)
-    mj = load(cm, head)
-    tj = load(ctype, head)
-    lo = 64 * w
-    bits = wp.uint64(0)
-    todo = reflector_bits
-    if tj != REFLECTOR:
-        todo = ~reflector_bits
-    if a >= lo + 63:
-        todo = wp.uint64(0)
-    elif a >= lo:
-        at = ONE << wp.uint64(a - lo)
-        todo = todo & ~(at | (at - ONE))  # positions after a
-    if n - lo < 64:
-        todo = todo & ((ONE << wp.uint64(n - lo)) - ONE)  # positions before n
-    while todo != wp.uint64(0):
-        c = lo + lowest_bit(todo)
-        ii = load(sorted_cand, base + c)
-        if load(ctype, ii) == tj:
-            if merge_distance2(load(cm, ii) - mj, load(cP_inv, ii)) <= merge_threshold:
-                bits = bits | (todo & (wp.uint64(0) - todo))
-        todo = todo & (todo - ONE)
-    return bits
 
 
 def _make_fused_step_kernel(
@@ -441,7 +399,7 @@ def _make_fused_step_kernel(
                     Kg = load(gain, k)
                     P_post = load(post_cov, k)
                 else:
-                    h, _S, _Si, Kg, P_post, _ln = update_terms(m, P, now, noise)
+                    _h, _S, _Si, Kg, P_post, _ln = update_terms(m, P, now, noise)
                 pos = load(pair_row, k)
                 P_post_inv = inverse22(P_post)
                 for w in range(GATE_WORDS):
@@ -499,10 +457,14 @@ def _make_fused_step_kernel(
             for t in range(lane, n * n_words, lanes):
                 a = t // n_words
                 w = t % n_words
-                row_word = typed_merge_row_word(
-                    sorted_cand, base, a, w, n, cm, cP_inv, ctype, load(type_words, b, w),
-                    merge_threshold,
-                )  # fmt: skip
+                # a merge needs equal types: visit only the word's positions on a's side of
+                # its reflector bits, about half of them (the type test still decides)
+                same_side = load(type_words, b, w)
+                if load(ctype, load(sorted_cand, base + a)) != REFLECTOR:
+                    same_side = ~same_side
+                row_word = merge_row_word(
+                    sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, same_side
+                )
                 store(members, base + a, w, row_word)
         barrier()
         if ok and wp.static(not one_lane) and lane == 0:

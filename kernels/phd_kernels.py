@@ -743,23 +743,31 @@ def merge_row_word(
     cP_inv: wp.array(dtype=mat22d),
     ctype: wp.array(dtype=i32),
     merge_threshold: f64,
-    skip: wp.uint64,
+    visit: wp.uint64,
 ) -> wp.uint64:
     """Word w of sorted candidate a's merge row: bit c - 64 w for each later c < n of a's
-    type with (m_c - m_a)^T P_c^-1 (m_c - m_a) <= U (sorted positions from ``base``); the
-    candidates whose bit is set in ``skip`` are not tested (their bits stay 0)."""
+    type with (m_c - m_a)^T P_c^-1 (m_c - m_a) <= U (sorted positions from ``base``); only
+    the candidates whose bit is set in ``visit`` are tested (the others' bits stay 0), in
+    order of their set bits."""
     head = load(sorted_cand, base + a)
     mj = load(cm, head)
     tj = load(ctype, head)
     lo = 64 * w
+    todo = visit
+    if a >= lo + 63 or lo >= n:
+        todo = wp.uint64(0)
+    elif a >= lo:
+        at = ONE << wp.uint64(a - lo)
+        todo = todo & ~(at | (at - ONE))  # positions after a
+    if n - lo < 64:
+        todo = todo & ((ONE << wp.uint64(wp.max(n - lo, 0))) - ONE)  # positions before n
     bits = wp.uint64(0)
-    for c in range(wp.max(lo, a + 1), wp.min(lo + 64, n)):
-        bit = ONE << wp.uint64(c - lo)
-        if (skip & bit) == wp.uint64(0):
-            ii = load(sorted_cand, base + c)
-            if load(ctype, ii) == tj:
-                if merge_distance2(load(cm, ii) - mj, load(cP_inv, ii)) <= merge_threshold:
-                    bits = bits | bit
+    while todo != wp.uint64(0):
+        ii = load(sorted_cand, base + lo + lowest_bit(todo))
+        if load(ctype, ii) == tj:
+            if merge_distance2(load(cm, ii) - mj, load(cP_inv, ii)) <= merge_threshold:
+                bits = bits | (todo & (wp.uint64(0) - todo))
+        todo = todo & (todo - ONE)
     return bits
 
 
@@ -790,7 +798,7 @@ def merge_rows_kernel(
     if a >= n or n > MERGE_LIMIT:
         return
     rows[k, w] = merge_row_word(
-        sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, wp.uint64(0)
+        sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, ~wp.uint64(0)
     )
 
 
@@ -855,7 +863,7 @@ def greedy_heads(
             h = h + 1
             for w in range(n_words):
                 bits = merge_row_word(
-                    sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, absorbed[w]
+                    sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, ~absorbed[w]
                 )
                 store(rows, base + a, w, bits)
                 absorbed[w] = absorbed[w] | bits
