@@ -10,7 +10,9 @@
 
 Synthetic batches (radarmap.kernels.synthetic.dense_batch): J components per UE near
 landmarks, M detections per UE of which ~80 % come from those landmarks. Every timed step
-starts from the same state (a copy made outside the clock). Times are medians over repeats
+starts from the same state (a copy made outside the clock; the device paths step one batch,
+set back with ``DeviceMixtureBatch.assign`` outside the clock, so that they time a stepper's
+steady state: its output sets made, nothing allocated). Times are medians over repeats
 after a warm-up, with wp.synchronize_device before each clock read.
 
 Paths: "numpy" = NumpyBatchStepper.step; "numpy-vectorized" = VectorizedBatchStepper.step (all
@@ -64,6 +66,19 @@ def median_time(fn, setup, repeats: int, device: str | None) -> float:
             wp.synchronize_device(device)
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def steady_step_time(batch0, args: tuple, repeats: int, device: str) -> float:
+    """Median seconds of one step of a batch set to ``batch0``'s state before each
+    (``assign``): the steady state of a stepper, whose two output sets the first steps made."""
+    batch = batch0.copy()
+    batch.step(*args)
+
+    def reset():
+        batch.assign(batch0)
+        return batch
+
+    return median_time(lambda b: b.step(*args), reset, repeats, device)
 
 
 def components(batch) -> int:
@@ -124,9 +139,7 @@ def bench_case(B: int, J: int, M: int, devices: list[str], repeats: int, numpy_m
         z_d = wp.array(flat, dtype=wp.vec2d, device=device)
         for path, fused in (("warp-device", True), ("warp-device-multi", False)):
             batch0 = kb.DeviceMixtureBatch.from_states(states, device=device, fused=fused)
-            t = median_time(
-                lambda b, a=(ue_d, off_d, z_d): b.step(*a), batch0.copy, repeats, device
-            )
+            t = steady_step_time(batch0, (ue_d, off_d, z_d), repeats, device)
             after = batch0.copy()
             after.step(ue_d, off_d, z_d)
             nbytes = step_bytes(batch0, after, len(flat))
@@ -166,7 +179,7 @@ def block_dim_sweep(device: str, repeats: int, block_dims=(32, 64, 128)) -> dict
         batch0 = kb.DeviceMixtureBatch.from_states(
             states, device=device, fused=True, block_dim=block_dim
         )
-        out[block_dim] = median_time(lambda b: b.step(*args), batch0.copy, repeats, device)
+        out[block_dim] = steady_step_time(batch0, args, repeats, device)
     return out
 
 
@@ -179,8 +192,10 @@ def step_device_ms(
     batch0 = kb.DeviceMixtureBatch.from_states(
         states, device=device, fused=True, block_dim=block_dim
     )
-    batch0.copy().step(*args)
     batch = batch0.copy()
+    for _ in range(2):  # the batch's two output sets
+        batch.step(*args)
+    batch.assign(batch0)
     wp.synchronize_device(device)
     wp.timing_begin(cuda_filter=wp.TIMING_ALL)
     batch.step(*args)
@@ -261,8 +276,9 @@ def host_overhead(device: str, repeats: int) -> float:
     states, ue, dets = synthetic.dense_batch(1, 1, 1, seed=3)
     batch0 = kb.DeviceMixtureBatch.from_states(states, device=device, fused=True)
     off = np.array([0, 1], dtype=np.int32)
-    z = np.concatenate(dets)
-    return median_time(lambda b: b.step(ue, off, z), batch0.copy, repeats, device)
+    inputs = ((ue, wp.vec2d), (off, wp.int32), (np.concatenate(dets), wp.vec2d))
+    args = tuple(wp.array(a, dtype=t, device=device) for a, t in inputs)
+    return steady_step_time(batch0, args, repeats, device)
 
 
 def check_against_numpy(device: str) -> dict:

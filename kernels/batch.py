@@ -13,6 +13,7 @@ numbers of pairs and candidates learnt from earlier steps (:class:`StepCapacity`
 ran out of capacity writes nothing and is redone (see :meth:`DeviceMixtureBatch.step`).
 """
 
+import contextlib
 import functools
 import math
 import threading
@@ -80,6 +81,11 @@ def _launch(kernel: wp.Kernel, dim: int | tuple[int, ...], inputs: list, device:
     """wp.launch, skipped when there are no threads."""
     if math.prod(dim if isinstance(dim, tuple) else (dim,)) > 0:
         wp.launch(kernel, dim=dim, inputs=inputs, device=device)
+
+
+def _mixture_arrays(m: "Mixtures") -> tuple[wp.array, ...]:
+    """A mixture's arrays in the order of its fields."""
+    return m.weights, m.means, m.covs, m.types, m.birth_ids, m.offsets
 
 
 @dataclass
@@ -546,6 +552,8 @@ class DeviceStepOutput:
 
     UE b's posterior is the first ``posterior_count[b]`` components of its new state, its
     births the ``2 * birth_count[b]`` after them; ``gated`` is per detection (int32 0/1).
+    A fused step's arrays, like its new mixtures, are rewritten by the step after next
+    (:class:`FusedStepBuffers`): copy what must outlive that.
     """
 
     posterior_count: wp.array
@@ -596,6 +604,41 @@ PADDED_OUTPUT = (("ow", wp.float64), ("om", wp.vec2d), ("oP", wp.mat22d), ("otyp
                  ("obid", wp.int64))  # fmt: skip
 
 
+class RecordedLaunches:
+    """Kernel launches recorded once (``record_cmd``) and replayed, their parameters re-packed
+    only where an input is not the one of the previous launch of that kernel: most of the
+    fused step's ~75 inputs are scratch buffers and settings that stay the same objects from
+    step to step, and packing them all cost ~0.3 ms per launch on the CPU machine and ~0.2
+    ms of host time on an H100 (bench/RESULTS.md)."""
+
+    def __init__(self, device: str) -> None:
+        self.device = device
+        self._launches: dict[wp.Kernel, tuple[wp.Launch, list]] = {}
+
+    def launch(self, kernel: wp.Kernel, dim: int, inputs: list, block_dim: int = 0) -> None:
+        """``wp.launch(kernel, dim, inputs)``, or with ``block_dim`` > 0
+        ``wp.launch_tiled(kernel, [dim], inputs, block_dim)``; nothing when dim is 0."""
+        if dim == 0:
+            return
+        launch_dim = [dim, block_dim] if block_dim else [dim]
+        cached = self._launches.get(kernel)
+        if cached is None or (block_dim and cached[0].block_dim != block_dim):
+            common = {"inputs": inputs, "device": self.device, "record_cmd": True}
+            if block_dim:
+                cmd = wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, **common)
+            else:
+                cmd = wp.launch(kernel, dim=dim, **common)
+            self._launches[kernel] = (cmd, list(inputs))  # references: ids stay unique
+        else:
+            cmd, last = cached
+            for i, value in enumerate(inputs):
+                if not _same_input(value, last[i]):
+                    cmd.set_param_at_index(i, value)
+                    last[i] = value
+            cmd.set_dim(launch_dim)
+        cmd.launch()
+
+
 class FusedScratch:
     """The fused step's scratch buffers by name, grown (plus a quarter) to the largest step
     seen and reused, so that a step allocates only what it returns. One per thread and
@@ -606,7 +649,7 @@ class FusedScratch:
         self.device = device
         self._arrays: dict[str, wp.array] = {}
         self._views: dict[str, tuple[wp.array, np.ndarray]] = {}
-        self._launches: dict[wp.Kernel, tuple[wp.Launch, list]] = {}
+        self.launches = RecordedLaunches(device)
 
     def get(self, name: str, n: int, dtype: type, width: int = 0) -> wp.array:
         """At least n rows (of ``width`` columns when width > 0), contents undefined."""
@@ -629,28 +672,6 @@ class FusedScratch:
     def padded_output(self, n: int) -> list[wp.array]:
         """The fused step's padded output rows (weights, means, covs, types, birth ids)."""
         return [self.get(name, n, dtype) for name, dtype in PADDED_OUTPUT]
-
-    def launch_tiled(self, kernel: wp.Kernel, dim: int, inputs: list, block_dim: int) -> None:
-        """``wp.launch_tiled(kernel, dim=[dim], ...)`` through a launch recorded per kernel
-        (``record_cmd``) whose parameters are re-packed only where an input is not the one
-        of the previous launch: most of the fused step's ~70 inputs are scratch buffers and
-        settings that stay the same objects from step to step, and packing them all cost
-        ~0.3 ms per launch on the CPU machine (bench/RESULTS.md)."""
-        cached = self._launches.get(kernel)
-        if cached is None or cached[0].block_dim != block_dim:
-            cmd = wp.launch_tiled(
-                kernel, dim=[dim], inputs=inputs, block_dim=block_dim, device=self.device,
-                record_cmd=True,
-            )  # fmt: skip
-            self._launches[kernel] = (cmd, list(inputs))  # references: ids stay unique
-        else:
-            cmd, last = cached
-            for i, value in enumerate(inputs):
-                if not _same_input(value, last[i]):
-                    cmd.set_param_at_index(i, value)
-                    last[i] = value
-            cmd.set_dim([dim, block_dim])
-        cmd.launch()
 
 
 def _same_input(value: object, last: object) -> bool:
@@ -698,11 +719,12 @@ def launch_fused_step(
     cand_slot: int,
     reads: list[wp.array],
     writes: list[wp.array],
+    launches: RecordedLaunches,
 ) -> None:
     """One launch of the fused step kernel over B UEs (``n_comp`` components, ``n_det``
-    detections in all): ``reads`` are its inputs from ``comp_off`` to ``next_birth_id`` and
-    ``writes`` its outputs from ``status`` to ``next_birth_out``, in its signature's order;
-    the settings come from ``c`` and the rest from ``scratch``."""
+    detections in all) through ``launches``: ``reads`` are its inputs from ``comp_off`` to
+    ``next_birth_id`` and ``writes`` its outputs from ``status`` to ``next_birth_out``, in its
+    signature's order; the settings come from ``c`` and the rest from ``scratch``."""
     n_cand = B * cand_slot
 
     def per(n: int, *named: tuple[str, type]) -> list[wp.array]:
@@ -734,16 +756,56 @@ def launch_fused_step(
         scratch.get("type_words", B, wp.uint64, K.MERGE_WORDS),
         *writes,
     ]  # fmt: skip
-    if B == 0:
-        return
     kernel = F.fused_step_kernel_one_lane if block_dim == 1 else F.fused_step_kernel
-    if wp.get_device(scratch.device).is_cpu:
-        # the recorded launch saves ~0.2 ms of packing per CPU step; on an H200 it made no
-        # measurable difference (bench/RESULTS.md, session 16), so CUDA keeps the plain one
-        with _cpu_tile_launch:
-            scratch.launch_tiled(kernel, B, inputs, block_dim)
-    else:
-        wp.launch_tiled(kernel, dim=[B], inputs=inputs, block_dim=block_dim, device=scratch.device)
+    is_cpu = wp.get_device(scratch.device).is_cpu
+    with _cpu_tile_launch if is_cpu else contextlib.nullcontext():
+        launches.launch(kernel, B, inputs, block_dim)
+
+
+class FusedStepBuffers:
+    """What a fused step of a :class:`DeviceMixtureBatch` writes: the new mixtures (rows for
+    ``rows`` components, offsets for ``num_ues``), the step's outputs and its status, plus
+    the step's recorded launches. A batch keeps two and alternates, so a step in the steady
+    state allocates nothing and re-packs only the kernel inputs that are new arrays (the
+    caller's UE positions and detections, when they are): the set a step writes held the
+    state of the step before last. On an H100 this cut the host's share of a step from
+    ~0.45 ms to ~0.14 ms (bench/RESULTS.md, session 24)."""
+
+    def __init__(self, num_ues: int, rows: int, detections: int, device: str) -> None:
+        self.rows, self.detections = rows, detections
+        offsets = wp.zeros(num_ues + 1, dtype=wp.int32, device=device)
+        self.mixtures = Mixtures.allocate(rows, offsets)
+        # the inclusive scan's destination (a batch of no UEs has none)
+        self.offsets_tail = offsets[1:] if num_ues > 0 else None
+        self.posterior_count, self.birth_count, self.total = (
+            _empty(num_ues, wp.int32, device) for _ in range(3)
+        )
+        self.gated = _empty(detections, wp.int32, device)
+        self._gated_view = self.gated
+        self.status = wp.zeros(2, dtype=wp.int32, device=device)
+        is_cpu = wp.get_device(device).is_cpu
+        self._status_host = (
+            self.status if is_cpu else wp.empty(2, dtype=wp.int32, device="cpu", pinned=True)
+        )
+        self._status_view = self._status_host.numpy()
+        self.launches = RecordedLaunches(device)
+
+    def fits(self, rows: int, detections: int) -> bool:
+        """Whether a step of ``rows`` output rows and ``detections`` detections fits."""
+        return rows <= self.rows and detections <= self.detections
+
+    def output(self, detections: int) -> DeviceStepOutput:
+        """The step's outputs, ``gated`` cut to this step's detections."""
+        if self._gated_view.shape[0] != detections:
+            self._gated_view = self.gated[:detections]
+        return DeviceStepOutput(self.posterior_count, self.birth_count, self._gated_view)
+
+    def read_status(self) -> tuple[int, int]:
+        """(overflow, most candidates of a UE): waits for the step's kernels."""
+        if self._status_host is not self.status:
+            wp.copy(self._status_host, self.status)
+            wp.synchronize_stream(wp.get_stream(self.status.device))
+        return int(self._status_view[0]), int(self._status_view[1])
 
 
 class DeviceMixtureBatch:
@@ -757,6 +819,10 @@ class DeviceMixtureBatch:
     checks and times both paths on a card); ``block_dim``: the fused kernel's lanes per UE (None:
     ``fused_step.BLOCK_DIM_CUDA`` on CUDA, 1 on the CPU; more than 1 on the CPU needs
     ``warp.config.enable_cpu_blocks``).
+
+    A fused step writes into the batch's spare :class:`FusedStepBuffers` and keeps the set it
+    read from as the next spare, so ``mixtures`` and a step's outputs stay valid until the
+    step after next rewrites them (:meth:`copy` and :meth:`to_states` keep a state).
     """
 
     def __init__(
@@ -783,6 +849,10 @@ class DeviceMixtureBatch:
         self.capacity = capacity or StepCapacity()
         self.parallel_reduce = parallel_reduce
         self._host_counts = host_counts  # components per UE while known on the host
+        # the fused step's two output sets: the one holding ``mixtures`` (None when they
+        # came from elsewhere) and the one the next step writes (see FusedStepBuffers)
+        self._written: FusedStepBuffers | None = None
+        self._spare: FusedStepBuffers | None = None
         is_cuda = wp.get_device(self.device).is_cuda
         self.fused = fused
         self.block_dim = block_dim or (F.BLOCK_DIM_CUDA if is_cuda else 1)
@@ -835,11 +905,8 @@ class DeviceMixtureBatch:
 
     def copy(self) -> "DeviceMixtureBatch":
         """A deep copy on the same device (sharing the learnt step capacity)."""
-        m = self.mixtures
-        mixtures = Mixtures(*(wp.clone(a) for a in (m.weights, m.means, m.covs, m.types)),
-                            wp.clone(m.birth_ids), wp.clone(m.offsets))  # fmt: skip
         return DeviceMixtureBatch(
-            mixtures,
+            Mixtures(*(wp.clone(a) for a in _mixture_arrays(self.mixtures))),
             wp.clone(self.ue_prev),
             wp.clone(self.has_prev),
             wp.clone(self.next_birth_id),
@@ -851,6 +918,31 @@ class DeviceMixtureBatch:
             self.fused,
             self.block_dim,
         )
+
+    def assign(self, other: "DeviceMixtureBatch") -> None:
+        """Set this batch's state to a copy of ``other``'s (same device and UEs), written into
+        the output set that holds this batch's state where it has the rows, so that the next
+        step still finds its spare set (a benchmark's or a replay's reset between steps)."""
+        if other.num_ues != self.num_ues or other.device != self.device:
+            raise ValueError("other: must have as many UEs, on the same device")
+        src = other.mixtures
+        n = src.weights.shape[0]
+        held = self._written
+        if held is None or held.rows < n:
+            self.mixtures = Mixtures(*(wp.empty_like(a) for a in _mixture_arrays(src)))
+            self._written = None
+        else:
+            self.mixtures = held.mixtures
+        for dst, a in zip(_mixture_arrays(self.mixtures), _mixture_arrays(src), strict=True):
+            wp.copy(dst, a, count=a.shape[0])
+        for dst, a in (
+            (self.ue_prev, other.ue_prev),
+            (self.has_prev, other.has_prev),
+            (self.next_birth_id, other.next_birth_id),
+            (self.steps, other.steps),
+        ):
+            wp.copy(dst, a)
+        self._host_counts = other._host_counts
 
     def _capacities(self, det_off: np.ndarray | None, n_det: int) -> tuple[int, int]:
         """Pair and candidate rows for this step: exact pairs while the host knows every UE's
@@ -920,66 +1012,69 @@ class DeviceMixtureBatch:
             cand_cap = max(cand_cap, int(totals[2]), self.mixtures.weights.shape[0] + pairs_cap)
         self.capacity.learn(totals)
         self.mixtures = new
+        self._written = None
         self._host_counts = None
         return out
 
     def _fused_step(
         self, ue: wp.array, det_off: wp.array, z: wp.array, stage: Callable[[str], None]
     ) -> DeviceStepOutput | None:
-        """The step as one fused launch (plus compaction); None when a UE does not fit the
-        fused limits (the state is then unchanged). A slot too small for a UE's candidates
-        is grown to what it needed and the step redone."""
-        tried: list[tuple[Mixtures, DeviceStepOutput]] = []
+        """The step as one fused launch (plus compaction) into the spare
+        :class:`FusedStepBuffers`; None when a UE does not fit the fused limits (the state is
+        then unchanged). A slot too small for a UE's candidates is grown to what it needed
+        and the step redone."""
+        n_det = z.shape[0]
+        n_out = self.num_ues * int(self.config.max_components) + 2 * n_det
+        buffers = self._spare
+        if buffers is None or not buffers.fits(n_out, n_det):
+            buffers = FusedStepBuffers(self.num_ues, _headroom(n_out), n_det + n_det // 4,
+                                       self.device)  # fmt: skip
 
         def attempt(cand_slot: int) -> tuple[int, int]:
-            status = wp.zeros(2, dtype=wp.int32, device=self.device)
-            tried.append(self._fused_attempt(ue, det_off, z, cand_slot, status))
-            overflow, largest = (int(v) for v in status.numpy())
+            self._fused_attempt(ue, det_off, z, cand_slot, buffers)
+            result = buffers.read_status()
             stage("fused")
-            return overflow, largest
+            return result
 
         if not self.capacity.fit_fused(attempt):
+            self._spare = buffers
             return None
-        self.mixtures, out = tried[-1]
+        self._spare, self._written = self._written, buffers
+        self.mixtures = buffers.mixtures
         self._host_counts = None
-        return out
+        return buffers.output(n_det)
 
     def _fused_attempt(
-        self, ue: wp.array, det_off: wp.array, z: wp.array, cand_slot: int, status: wp.array
-    ) -> tuple[Mixtures, DeviceStepOutput]:
-        """One try of :meth:`_fused_step`; the state is only changed when status[0] stays 0."""
+        self, ue: wp.array, det_off: wp.array, z: wp.array, cand_slot: int,
+        out: FusedStepBuffers,
+    ) -> None:  # fmt: skip
+        """One try of :meth:`_fused_step` into ``out``; the state is only changed when
+        ``out.status[0]`` stays 0."""
         d, c, B, mix = self.device, self.config, self.num_ues, self.mixtures
         n_comp, n_det = mix.weights.shape[0], z.shape[0]
         J_max = int(c.max_components)
         n_out = B * J_max + 2 * n_det
         scratch = fused_scratch(d)
+        run = out.launches.launch
+        out.status.zero_()
         slot = scratch.get("slot", B + 1, wp.int32)
-        _launch(K.slot_kernel, B + 1, [det_off, J_max, slot], d)
-        padded = Mixtures(*scratch.padded_output(n_out), slot)
-        post_count, birth_count, total = (_empty(B, wp.int32, d) for _ in range(3))
-        gated = _empty(n_det, wp.int32, d)
+        run(K.slot_kernel, B + 1, [det_off, J_max, slot])
+        padded = scratch.padded_output(n_out)
         next_ids = scratch.get("next_ids", B, wp.int64)
         reads = [mix.offsets, mix.weights, mix.means, mix.covs, mix.types, mix.birth_ids,
                  self.ue_prev, self.has_prev, ue, det_off, z, self.next_birth_id]  # fmt: skip
-        writes = [status, gated, padded.weights, padded.means, padded.covs, padded.types,
-                  padded.birth_ids, post_count, birth_count, total, next_ids]  # fmt: skip
-        launch_fused_step(scratch, c, self.block_dim, B, n_comp, n_det, cand_slot, reads, writes)
-        new = Mixtures.allocate(n_out, _offsets(total))
-        _launch(
-            K.compact_kernel,
-            n_out,
-            [new.offsets, slot, status, padded.weights, padded.means, padded.covs,
-             padded.types, padded.birth_ids, new.weights, new.means, new.covs, new.types,
-             new.birth_ids],
-            d,
-        )  # fmt: skip
-        _launch(
-            F.commit_kernel,
-            B,
-            [ue, next_ids, status, self.ue_prev, self.has_prev, self.next_birth_id, self.steps],
-            d,
+        writes = [out.status, out.gated, *padded, out.posterior_count, out.birth_count,
+                  out.total, next_ids]  # fmt: skip
+        launch_fused_step(
+            scratch, c, self.block_dim, B, n_comp, n_det, cand_slot, reads, writes, out.launches
         )
-        return new, DeviceStepOutput(post_count, birth_count, gated)
+        new = out.mixtures
+        if out.offsets_tail is not None:
+            wp.utils.array_scan(out.total, out.offsets_tail, inclusive=True)
+        run(K.compact_kernel, n_out, [new.offsets, slot, out.status, *padded, new.weights,
+                                      new.means, new.covs, new.types, new.birth_ids])  # fmt: skip
+        run(F.commit_kernel, B, [ue, next_ids, out.status, self.ue_prev, self.has_prev,
+                                 self.next_birth_id, self.steps])  # fmt: skip
 
     def _attempt(
         self,
@@ -1195,7 +1290,9 @@ class WarpBatchStepper(FlatBatchStepper):
 
         def attempt(cand_slot: int) -> tuple[int, int]:
             status_view[:2] = 0
-            launch_fused_step(scratch, c, block_dim, B, n_comp, n_det, cand_slot, reads, writes)
+            launch_fused_step(
+                scratch, c, block_dim, B, n_comp, n_det, cand_slot, reads, writes, scratch.launches
+            )
             return int(status_view[0]), int(status_view[1])
 
         if not self.capacity.fit_fused(attempt):

@@ -464,17 +464,75 @@ def test_fused_step_dense_and_slot_growth(block_dim: int) -> None:
         drift = [z + np.array([0.02 * k, 0.0]) for z in dets]
         results = stepper.step(ref, ue + 0.2 * k, drift)
         out = batch.step(ue + 0.2 * k, det_off, np.concatenate(drift))
-        np.testing.assert_array_equal(
-            out.posterior_count.numpy(), [len(r.posterior) for r in results]
-        )
-        np.testing.assert_array_equal(
-            out.gated.numpy().astype(bool), np.concatenate([r.gated for r in results])
-        )
-        for r, t in zip(ref, batch.to_states(), strict=True):
-            same_mixture(r.mixture, t.mixture)
-            assert (r.next_birth_id, r.steps) == (t.next_birth_id, t.steps)
+        same_step_output(out, results)
+        same_states(ref, batch)
     assert 60 < capacity.fused_slot <= fused_step.CAND_SLOT
     assert capacity.pairs == 0  # the multi-launch step never ran
+
+
+def same_step_output(out: kb.DeviceStepOutput, results: list) -> None:
+    """A device step's outputs against the numpy stepper's results of the same step."""
+    np.testing.assert_array_equal(out.posterior_count.numpy(), [len(r.posterior) for r in results])
+    np.testing.assert_array_equal(
+        out.gated.numpy().astype(bool), np.concatenate([r.gated for r in results])
+    )
+
+
+def same_states(ref: list[FilterState], batch: kb.DeviceMixtureBatch) -> None:
+    for r, t in zip(ref, batch.to_states(), strict=True):
+        same_mixture(r.mixture, t.mixture)
+        assert (r.next_birth_id, r.steps) == (t.next_birth_id, t.steps)
+
+
+@pytest.mark.parametrize("block_dim", [1, 8])
+def test_fused_steps_alternate_two_output_sets_and_grow_them(block_dim: int) -> None:
+    """From the third step on, a fused step writes into the set the step before last wrote
+    (the same device rows), and a step's outputs still hold its values after the next step;
+    a step with more detections than the spare set holds grows it. Every step equals numpy's."""
+    states, ue, dets = dense_batch(5, 20, 12, seed=29)
+    batch = kb.DeviceMixtureBatch.from_states(states, device=DEVICE, block_dim=block_dim)
+    ref = copy.deepcopy(states)
+    stepper = NumpyBatchStepper()
+    rows, previous = [], None
+    for k in range(6):
+        drift = [z + np.array([0.02 * k, 0.0]) for z in dets]
+        if k == 4:  # UE 0 sees its detections 4 times over: more than either set holds
+            drift[0] = np.concatenate([drift[0] + np.array([2.0 * e, 0.5 * e]) for e in range(4)])
+        det_off = np.concatenate([[0], np.cumsum([len(z) for z in drift])])
+        results = stepper.step(ref, ue + 0.2 * k, drift)
+        out = batch.step(ue + 0.2 * k, det_off, np.concatenate(drift))
+        if previous is not None:  # the step before's outputs, intact after this one
+            same_step_output(*previous)
+        same_step_output(out, results)
+        same_states(ref, batch)
+        previous = (out, results)
+        rows.append(batch.mixtures.weights.ptr)
+    assert rows[2] == rows[0] and rows[3] == rows[1] and rows[0] != rows[1]
+    assert rows[4] not in rows[:4]  # grown at step 4
+
+
+def test_assign_resets_a_batch_in_its_own_output_sets() -> None:
+    """assign() puts another batch's state into the set that holds this one's: the next step
+    equals numpy's first step from that state and writes the spare set (no new rows); a batch
+    of other UEs is refused, naming ``other``."""
+    states, ue, dets = dense_batch(4, 20, 12, seed=31)
+    det_off = np.concatenate([[0], np.cumsum([len(z) for z in dets])])
+    flat = np.concatenate(dets)
+    start = kb.DeviceMixtureBatch.from_states(states, device=DEVICE, block_dim=1)
+    batch = start.copy()
+    for _ in range(2):
+        batch.step(ue, det_off, flat)
+    sets = {batch.mixtures.weights.ptr, batch._spare.mixtures.weights.ptr}
+    for _ in range(2):
+        batch.assign(start)
+        same_states(states, batch)
+        ref = copy.deepcopy(states)
+        results = NumpyBatchStepper().step(ref, ue, dets)
+        same_step_output(batch.step(ue, det_off, flat), results)
+        same_states(ref, batch)
+        assert batch.mixtures.weights.ptr in sets
+    with pytest.raises(ValueError, match="other"):
+        batch.assign(kb.DeviceMixtureBatch.from_states(states[:2], device=DEVICE))
 
 
 def test_a_fused_kernel_cut_after_a_stage_reports_every_ue_empty(
@@ -666,27 +724,37 @@ def test_a_step_reads_strided_device_inputs_as_their_values() -> None:
 
 
 @wp.kernel
-def _scaled_kernel(
+def _scaled_tiled_kernel(
     a: wp.array(dtype=wp.float64), scale: wp.float64, out: wp.array(dtype=wp.float64)
 ):
     i, _lane = wp.tid()
     out[i] = a[i] * scale
 
 
-def test_a_recorded_launch_repacks_every_input_that_changed() -> None:
-    """FusedScratch.launch_tiled replays one recorded launch per kernel: a new array, a new
-    scalar, a scalar of another type and a new size each reach the kernel, alongside inputs
-    that stay the same objects."""
-    scratch = kb.FusedScratch("cpu")
+@wp.kernel
+def _scaled_kernel(
+    a: wp.array(dtype=wp.float64), scale: wp.float64, out: wp.array(dtype=wp.float64)
+):
+    i = wp.tid()
+    out[i] = a[i] * scale
+
+
+@pytest.mark.parametrize("block_dim", [0, 1])
+def test_a_recorded_launch_repacks_every_input_that_changed(block_dim: int) -> None:
+    """RecordedLaunches replays one recorded launch per kernel, plain (block_dim 0) or tiled:
+    a new array, a new scalar, a scalar of another type and a new size each reach the kernel,
+    alongside inputs that stay the same objects; a launch of no threads does nothing."""
+    launches = kb.RecordedLaunches("cpu")
+    kernel = _scaled_tiled_kernel if block_dim else _scaled_kernel
     out = wp.zeros(4, dtype=wp.float64, device="cpu")
     a = wp.array(np.arange(4.0), dtype=wp.float64, device="cpu")
     b = wp.array(np.arange(4.0) + 10.0, dtype=wp.float64, device="cpu")
-    steps = [(a, 2.0, 4), (b, 2.0, 4), (b, 3.0, 4), (b, 3, 4), (a, 3.0, 2)]
+    steps = [(a, 2.0, 4), (b, 2.0, 4), (b, 3.0, 4), (b, 3, 4), (a, 3.0, 2), (b, 5.0, 0)]
     for array, scale, n in steps:
         out.zero_()
         with kb._cpu_tile_launch:
-            scratch.launch_tiled(_scaled_kernel, n, [array, scale, out], 1)
+            launches.launch(kernel, n, [array, scale, out], block_dim)
         want = np.zeros(4)
         want[:n] = array.numpy()[:n] * scale
         np.testing.assert_array_equal(out.numpy(), want)
-    assert len(scratch._launches) == 1  # one recorded launch, replayed
+    assert len(launches._launches) == 1  # one recorded launch, replayed
