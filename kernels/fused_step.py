@@ -110,7 +110,7 @@ def _make_fused_step_kernel(
     """The fused step kernel for one lane per UE (``one_lane``: the CPU) or several (CUDA);
     ``cuda_max_registers`` caps the registers per thread on CUDA (``__maxnreg__``).
 
-    One body, two kernels: the one-lane stages (range-sorted gating window, component-major
+    One body, two kernels: the one-lane stages (insertion sort of the ranges, component-major
     denominators, stage 1's moments read back, running sums) are chosen at code generation
     (``wp.static``), so the several-lane kernel carries none of their code or registers.
 
@@ -157,7 +157,7 @@ def _make_fused_step_kernel(
         pred_cov: wp.array(dtype=mat22d),
         gain: wp.array(dtype=mat22d),
         post_cov: wp.array(dtype=mat22d),
-        # one lane only, per-detection (det_off layout): the ranges sorted, and their detections
+        # per-detection (det_off layout): the ranges sorted, and their detections
         range_sorted: wp.array(dtype=f64),
         range_order: wp.array(dtype=i32),
         gate_bits: wp.array2d(dtype=wp.uint64),
@@ -212,9 +212,10 @@ def _make_fused_step_kernel(
         fits = M <= MAX_DETECTIONS
 
         # 1. per component: prediction, update terms and gate bits (phd_kernels.pair_kernel).
-        # One lane sorts the detections by range first (stable insertion sort, M <= 128) and
-        # tests, per component, only those in a window around its predicted range that holds
-        # every detection the range screen below can pass (~5 of 30 in the service's load)
+        # The detections are sorted by range first (stable; one lane: insertion sort, several:
+        # each lane ranks its detections, M <= 128), and each component tests only those in a
+        # window around its predicted range that holds every detection the range screen below
+        # can pass (~5 of 30 in the service's load)
         if fits and wp.static(one_lane):
             for j in range(M):
                 r = load(detections, d0 + j)[0]
@@ -227,6 +228,18 @@ def _make_fused_step_kernel(
                     t = t - 1
                 store(range_sorted, d0 + t, r)
                 store(range_order, d0 + t, j)
+        elif fits:
+            for j in range(lane, M, lanes):
+                r = load(detections, d0 + j)[0]
+                rank = int(0)
+                for e in range(M):
+                    r_e = load(detections, d0 + e)[0]
+                    if r_e < r or (r_e == r and e < j):
+                        rank = rank + 1
+                store(range_sorted, d0 + rank, r)
+                store(range_order, d0 + rank, j)
+        if wp.static(not one_lane):
+            barrier()
         if fits:
             for i in range(lane, J, lanes):
                 k = c0 + i
@@ -248,40 +261,33 @@ def _make_fused_step_kernel(
                 # whose computed d2 could round to <= T_G
                 range_bound = gate_threshold * S[0, 0] * GATE_SCREEN_MARGIN
                 n_gated = int(0)
-                if wp.static(one_lane):
-                    for w in range(GATE_WORDS):
-                        store(gate_bits, k, w, wp.uint64(0))
-                    # the window is wider than the screen by far more than rounding can move
-                    # |dr| or h_r -+ half: the screen itself still decides, as below
-                    half = wp.sqrt(range_bound) * f64(1.000001) + wp.abs(h[0]) * f64(1e-12)
-                    lo = int(0)
-                    hi = int(M)
-                    while lo < hi:  # the first sorted range >= h_r - half
-                        mid = (lo + hi) // 2
-                        if load(range_sorted, d0 + mid) < h[0] - half:
-                            lo = mid + 1
+                low_word = wp.uint64(0)  # detections 0-63 (GATE_WORDS = 2)
+                high_word = wp.uint64(0)  # 64-127
+                # the window is wider than the screen by far more than rounding can move |dr|
+                # or h_r -+ half: the screen itself still decides, as below
+                half = wp.sqrt(range_bound) * f64(1.000001) + wp.abs(h[0]) * f64(1e-12)
+                lo = int(0)
+                hi = int(M)
+                while lo < hi:  # the first sorted range >= h_r - half
+                    mid = (lo + hi) // 2
+                    if load(range_sorted, d0 + mid) < h[0] - half:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                t = lo
+                while t < M:
+                    if load(range_sorted, d0 + t) > h[0] + half:
+                        break
+                    j = load(range_order, d0 + t)
+                    if in_gate(load(detections, d0 + j), h, Si, range_bound, gate_threshold):
+                        if j < 64:
+                            low_word = low_word | (ONE << wp.uint64(j))
                         else:
-                            hi = mid
-                    t = lo
-                    while t < M:
-                        if load(range_sorted, d0 + t) > h[0] + half:
-                            break
-                        j = load(range_order, d0 + t)
-                        if in_gate(load(detections, d0 + j), h, Si, range_bound, gate_threshold):
-                            word = load(gate_bits, k, j // 64)
-                            store(gate_bits, k, j // 64, word | (ONE << wp.uint64(j % 64)))
-                            n_gated = n_gated + 1
-                        t = t + 1
-                else:
-                    for w in range(GATE_WORDS):
-                        bits = wp.uint64(0)
-                        for j in range(64 * w, wp.min(64 * w + 64, M)):
-                            if in_gate(
-                                load(detections, d0 + j), h, Si, range_bound, gate_threshold
-                            ):
-                                bits = bits | (ONE << wp.uint64(j - 64 * w))
-                                n_gated = n_gated + 1
-                        store(gate_bits, k, w, bits)
+                            high_word = high_word | (ONE << wp.uint64(j - 64))
+                        n_gated = n_gated + 1
+                    t = t + 1
+                store(gate_bits, k, 0, low_word)
+                store(gate_bits, k, 1, high_word)
                 store(gate_count, k, n_gated)
         barrier()
 
