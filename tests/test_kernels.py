@@ -306,6 +306,50 @@ def test_reduce_matches_numpy(max_components: int, parallel: bool) -> None:
     assert merged > 10
 
 
+def test_merge_rows_equal_the_exact_gate_under_the_box_screen() -> None:
+    """merge_rows_kernel's rows (sorted positions a < c of one type) against numpy's exact
+    gate (m_c - m_a)^T P_c^-1 (m_c - m_a) <= U, for candidates with elongated, correlated
+    covariances (condition numbers up to 1e4), so that many gated pairs lie far outside any
+    round screen and only a box of the candidate's own variances keeps them."""
+    rng = np.random.default_rng(21)
+    n, U = 200, 4.0
+    angle = rng.uniform(0.0, np.pi, n)
+    rot = np.stack([np.cos(angle), -np.sin(angle), np.sin(angle), np.cos(angle)], 1)
+    rot = rot.reshape(n, 2, 2)
+    scales = np.stack([rng.uniform(0.05, 1.0, n), rng.uniform(1e-4, 0.05, n)], 1)
+    covs = rot @ (scales[:, :, None] * np.eye(2)) @ np.swapaxes(rot, 1, 2)
+    means = rng.uniform(-3.0, 3.0, (n, 2))
+    types = rng.integers(0, 2, n)
+    weights = rng.uniform(0.01, 1.0, n)
+    mix = GaussianMixture(weights, means, covs, types.astype(np.int8), np.arange(n))
+    cand = kb.Mixtures.from_host([mix], DEVICE)
+    status = wp.zeros(3, dtype=wp.int32, device=DEVICE)
+    order, kept = (wp.empty(n, dtype=wp.int32, device=DEVICE) for _ in range(2))
+    wp.launch(K.prune_rank_kernel, n, [cand.offsets, status, cand.weights, 1e-3, order, kept],
+              device=DEVICE)  # fmt: skip
+    inv = wp.array(np.linalg.inv(covs), dtype=wp.mat22d, device=DEVICE)
+    rows = wp.zeros((n, K.MERGE_WORDS), dtype=wp.uint64, device=DEVICE)
+    wp.launch(
+        K.merge_rows_kernel,
+        (n, K.MERGE_WORDS),
+        [cand.offsets, status, kept, order, cand.means, cand.covs, inv, cand.types, U, rows],
+        device=DEVICE,
+    )
+    got = np.unpackbits(rows.numpy().view(np.uint8), axis=1, bitorder="little")[:, :n]
+    s = order.numpy()  # candidate at each sorted position
+    d = means[s][None, :, :] - means[s][:, None, :]  # [a, c] = m_c - m_a
+    d2 = np.einsum("aci,cij,acj->ac", d, np.linalg.inv(covs[s]), d)
+    want = (
+        (d2 <= U)
+        & (types[s][None, :] == types[s][:, None])
+        & np.triu(np.ones((n, n), dtype=bool), 1)
+    )
+    np.testing.assert_array_equal(got, want.astype(np.uint8))
+    var = np.einsum("cii->ci", covs[s])
+    outside_round = np.abs(d).max(axis=2) ** 2 > U * np.min(var, axis=1)[None, :]
+    assert want.sum() > 100 and (want & outside_round).sum() > 20
+
+
 def test_births_match_numpy() -> None:
     config = PhdConfig()
     rng = np.random.default_rng(5)
