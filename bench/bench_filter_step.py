@@ -193,9 +193,9 @@ def step_device_ms(
         states, device=device, fused=True, block_dim=block_dim
     )
     batch = batch0.copy()
-    for _ in range(2):  # the batch's two output sets
+    for _ in range(2):  # the batch's two output sets, each launch on batch0's state
         batch.step(*args)
-    batch.assign(batch0)
+        batch.assign(batch0)
     wp.synchronize_device(device)
     wp.timing_begin(cuda_filter=wp.TIMING_ALL)
     batch.step(*args)

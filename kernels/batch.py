@@ -418,18 +418,7 @@ def reduce(
         _launch(
             K.merge_rows_kernel,
             (n, K.MERGE_WORDS),
-            [
-                off,
-                st,
-                kept,
-                order,
-                cand.means,
-                cand.covs,
-                inv,
-                cand.types,
-                config.merge_threshold,
-                rows,
-            ],
+            [off, st, kept, order, cand.means, inv, cand.types, config.merge_threshold, rows],
             d,
         )
         J_max = int(config.max_components)

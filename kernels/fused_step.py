@@ -447,9 +447,8 @@ def _make_fused_step_kernel(
         n_words = (n + 63) // 64  # words past the last candidate stay unread
         if ok and wp.static(one_lane):
             nh_one_lane = greedy_heads(
-                sorted_cand, base, n, n_words, cm, cP, cP_inv, ctype, merge_threshold, members,
-                heads,
-            )  # fmt: skip
+                sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members, heads
+            )
             store(n_heads, b, nh_one_lane)
         if ok and wp.static(not one_lane):  # each word's positions of type REFLECTOR
             for w in range(lane, n_words, lanes):
@@ -470,7 +469,7 @@ def _make_fused_step_kernel(
                 if load(ctype, load(sorted_cand, base + a)) != REFLECTOR:
                     same_side = ~same_side
                 row_word = merge_row_word(
-                    sorted_cand, base, a, w, n, cm, cP, cP_inv, ctype, merge_threshold, same_side
+                    sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, same_side
                 )
                 store(members, base + a, w, row_word)
         barrier()

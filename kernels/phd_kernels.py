@@ -654,9 +654,6 @@ MERGE_WORDS = wp.constant(
 )  # bit-set words per row of the parallel merge: UEs of up to 256 kept candidates
 MERGE_LIMIT = wp.constant(64 * MERGE_WORDS)
 ONE = wp.constant(wp.uint64(1))
-# merge_row_word's box screen is this much wider than its exact bound, so that no pair whose
-# computed distance is within the gate is screened out (cond(P) up to ~1e12 in float64)
-MERGE_SCREEN_MARGIN = wp.constant(wp.float64(1.0 + 1e-3))
 
 
 @wp.func
@@ -743,7 +740,6 @@ def merge_row_word(
     w: int,
     n: int,
     cm: wp.array(dtype=vec2d),
-    cP: wp.array(dtype=mat22d),
     cP_inv: wp.array(dtype=mat22d),
     ctype: wp.array(dtype=i32),
     merge_threshold: f64,
@@ -752,16 +748,10 @@ def merge_row_word(
     """Word w of sorted candidate a's merge row: bit c - 64 w for each later c < n of a's
     type with (m_c - m_a)^T P_c^-1 (m_c - m_a) <= U (sorted positions from ``base``); only
     the candidates whose bit is set in ``visit`` are tested (the others' bits stay 0), in
-    order of their set bits.
-
-    Since d^T P^-1 d >= d_x^2 / P_xx and >= d_y^2 / P_yy, a candidate outside the box
-    d_x^2 <= U P_xx, d_y^2 <= U P_yy (widened by MERGE_SCREEN_MARGIN against rounding) is
-    out of the gate without its inverse covariance: most are, and the full test decides the
-    rest."""
+    order of their set bits."""
     head = load(sorted_cand, base + a)
     mj = load(cm, head)
     tj = load(ctype, head)
-    box = merge_threshold * MERGE_SCREEN_MARGIN
     lo = 64 * w
     todo = visit
     if a >= lo + 63 or lo >= n:
@@ -775,11 +765,8 @@ def merge_row_word(
     while todo != wp.uint64(0):
         ii = load(sorted_cand, base + lo + lowest_bit(todo))
         if load(ctype, ii) == tj:
-            d = load(cm, ii) - mj
-            Pc = load(cP, ii)
-            if d[0] * d[0] <= box * Pc[0, 0] and d[1] * d[1] <= box * Pc[1, 1]:
-                if merge_distance2(d, load(cP_inv, ii)) <= merge_threshold:
-                    bits = bits | (todo & (wp.uint64(0) - todo))
+            if merge_distance2(load(cm, ii) - mj, load(cP_inv, ii)) <= merge_threshold:
+                bits = bits | (todo & (wp.uint64(0) - todo))
         todo = todo & (todo - ONE)
     return bits
 
@@ -791,7 +778,6 @@ def merge_rows_kernel(
     kept: wp.array(dtype=i32),
     sorted_cand: wp.array(dtype=i32),
     cm: wp.array(dtype=vec2d),
-    cP: wp.array(dtype=mat22d),
     cP_inv: wp.array(dtype=mat22d),
     ctype: wp.array(dtype=i32),
     merge_threshold: f64,
@@ -812,7 +798,7 @@ def merge_rows_kernel(
     if a >= n or n > MERGE_LIMIT:
         return
     rows[k, w] = merge_row_word(
-        sorted_cand, base, a, w, n, cm, cP, cP_inv, ctype, merge_threshold, ~wp.uint64(0)
+        sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, ~wp.uint64(0)
     )
 
 
@@ -860,7 +846,6 @@ def greedy_heads(
     n: int,
     n_words: int,
     cm: wp.array(dtype=vec2d),
-    cP: wp.array(dtype=mat22d),
     cP_inv: wp.array(dtype=mat22d),
     ctype: wp.array(dtype=i32),
     merge_threshold: f64,
@@ -878,9 +863,8 @@ def greedy_heads(
             h = h + 1
             for w in range(n_words):
                 bits = merge_row_word(
-                    sorted_cand, base, a, w, n, cm, cP, cP_inv, ctype, merge_threshold,
-                    ~absorbed[w],
-                )  # fmt: skip
+                    sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, ~absorbed[w]
+                )
                 store(rows, base + a, w, bits)
                 absorbed[w] = absorbed[w] | bits
     return h

@@ -306,11 +306,11 @@ def test_reduce_matches_numpy(max_components: int, parallel: bool) -> None:
     assert merged > 10
 
 
-def test_merge_rows_equal_the_exact_gate_under_the_box_screen() -> None:
+def test_merge_rows_equal_the_exact_gate() -> None:
     """merge_rows_kernel's rows (sorted positions a < c of one type) against numpy's exact
     gate (m_c - m_a)^T P_c^-1 (m_c - m_a) <= U, for candidates with elongated, correlated
-    covariances (condition numbers up to 1e4), so that many gated pairs lie far outside any
-    round screen and only a box of the candidate's own variances keeps them."""
+    covariances (condition numbers up to 1e4): many gated pairs lie outside the circle of
+    any covariance's smaller variance."""
     rng = np.random.default_rng(21)
     n, U = 200, 4.0
     angle = rng.uniform(0.0, np.pi, n)
@@ -332,7 +332,7 @@ def test_merge_rows_equal_the_exact_gate_under_the_box_screen() -> None:
     wp.launch(
         K.merge_rows_kernel,
         (n, K.MERGE_WORDS),
-        [cand.offsets, status, kept, order, cand.means, cand.covs, inv, cand.types, U, rows],
+        [cand.offsets, status, kept, order, cand.means, inv, cand.types, U, rows],
         device=DEVICE,
     )
     got = np.unpackbits(rows.numpy().view(np.uint8), axis=1, bitorder="little")[:, :n]
