@@ -752,6 +752,7 @@ def launch_fused_step(
         scratch.get("members", n_cand, wp.uint64, K.MERGE_WORDS),
         scratch.get("heads", n_cand, wp.int32),
         scratch.get("n_heads", B, wp.int32),
+        scratch.get("type_words", B, wp.uint64, K.MERGE_WORDS),
         *writes,
     ]  # fmt: skip
     kernel = F.fused_step_kernel_one_lane if block_dim == 1 else F.fused_step_kernel
@@ -854,7 +855,6 @@ class DeviceMixtureBatch:
         is_cuda = wp.get_device(self.device).is_cuda
         self.fused = fused
         self.block_dim = block_dim or (F.BLOCK_DIM_CUDA if is_cuda else 1)
-        F.check_block_dim(self.block_dim)
 
     @property
     def num_ues(self) -> int:
@@ -1156,8 +1156,6 @@ class WarpBatchStepper(FlatBatchStepper):
         self.parallel_reduce = parallel_reduce
         self.fused = fused
         self.block_dim = block_dim
-        if block_dim is not None:
-            F.check_block_dim(block_dim)
         self.capacity = StepCapacity()  # learnt over calls
         self._on_host = fused and wp.get_device(self.device).is_cpu
         init_warp()

@@ -13,10 +13,9 @@ stages:
    masses (gated i, in order);
 3. lanes over components: the missed copy, then the posterior of each gated pair;
 4. lanes over candidates: prune and rank by weight (stable, descending; one lane sorts);
-5. the merge-gate bit rows: lanes over a chunk of sorted candidates, tested against each
-   earlier candidate at once, a vote of the lanes giving the chunk's bits of its row; one
-   lane picks the heads (one lane alone: both in one greedy pass, gating a head only against
-   the unabsorbed);
+5. lanes over (candidate, 64-bit word): the merge-gate bit rows (tested against the candidates
+   of its own type only); one lane picks the heads (one lane alone: both in one greedy pass,
+   gating a head only against the unabsorbed);
 6. lanes over clusters: moment matching, the cap, the write to UE b's padded output slot;
 7. lanes over detections: births of the ungated detections after the posterior.
 
@@ -42,6 +41,7 @@ import warp as wp
 from radarmap.kernels.phd_kernels import (
     MERGE_WORDS,
     ONE,
+    REFLECTOR,
     advance_ue,
     birth_component,
     cap_keep,
@@ -56,7 +56,7 @@ from radarmap.kernels.phd_kernels import (
     lowest_bit,
     mahalanobis2,
     mat22d,
-    merge_distance2,
+    merge_row_word,
     overflowed,
     pick_heads,
     posterior_mean,
@@ -76,41 +76,13 @@ GATE_WORDS = wp.constant(_GATE_WORDS)  # 64-bit gate words per component
 MAX_DETECTIONS = wp.constant(64 * _GATE_WORDS)  # per UE: one gate bit per detection
 GATE_SCREEN_MARGIN = wp.constant(wp.float64(1.0 + 1e-6))  # see stage 1
 BLOCK_DIM_CUDA = 32  # lanes per UE on CUDA: best of 32-256 on an H100 without tiles (dc87a5b)
-LANE_COUNTS = (1, 2, 4, 8, 16, 32)  # one warp's (the votes), dividing a 64-bit merge word
 # Registers per thread of the several-lane kernel (__maxnreg__): 72 made the B = 10 000 kernel
 # 7 % faster on an H100 than none (128 used) in bench_filter_step's sweep of 48-128
 CUDA_MAX_REGISTERS = 72
 
 
-def check_block_dim(block_dim: int) -> None:
-    """Refuse a number of lanes per UE that the fused kernels cannot run (LANE_COUNTS)."""
-    if block_dim not in LANE_COUNTS:
-        raise ValueError(f"block_dim: the fused step runs {LANE_COUNTS} lanes, got {block_dim}")
-
-
 @wp.func_native("WP_TILE_SYNC();")
 def barrier(): ...
-
-
-# A vote of the block's lanes (one warp: at most 32, every one of which must reach the call):
-# bit l of the result is lane l's ``pred != 0``. On the CPU, where the lanes are fibers of one
-# thread taking turns at barriers (warp.config.enable_cpu_blocks), the votes pass through a
-# static array: CPU launches of the fused kernel are serialised (batch._cpu_tile_launch).
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-return __ballot_sync(blockDim.x >= 32 ? 0xffffffffu : (1u << blockDim.x) - 1u, pred);
-#else
-static int votes[32];
-WP_TILE_SYNC();
-votes[WP_TILE_THREAD_IDX] = pred;
-WP_TILE_SYNC();
-unsigned int mask = 0;
-for (int l = 0; l < WP_TILE_BLOCK_DIM; ++l)
-    mask |= (unsigned int)(votes[l] != 0) << l;
-return mask;
-#endif
-""")
-def lane_ballot(pred: int) -> wp.uint32: ...
 
 
 @wp.func
@@ -209,6 +181,7 @@ def _make_fused_step_kernel(
         heads: wp.array(dtype=i32),
         # per-UE scratch
         n_heads: wp.array(dtype=i32),
+        type_words: wp.array2d(dtype=wp.uint64),
         # outputs: [overflow, largest candidate count], per detection, UE b's padded slot, per UE
         status: wp.array(dtype=i32),
         det_gated: wp.array(dtype=i32),
@@ -459,14 +432,11 @@ def _make_fused_step_kernel(
         if ok and wp.static(one_lane):
             n = sort_by_weight(cw, base, end, prune_threshold, sorted_cand, heads)
         elif ok:
-            for lo in range(base, end, lanes):  # every lane votes in every chunk
-                k = lo + lane
-                kept = int(0)
-                if k < end:
-                    if load(cw, k) >= prune_threshold:
-                        kept = 1
-                n = n + wp.bit_count(wp.uint64(lane_ballot(kept)))
-                if kept != 0:
+            for e in range(base, end):
+                if load(cw, e) >= prune_threshold:
+                    n = n + 1
+            for k in range(base + lane, end, lanes):
+                if load(cw, k) >= prune_threshold:
                     rank, _n = weight_rank(cw, base, end, k, prune_threshold)
                     store(sorted_cand, base + rank, k)
         barrier()
@@ -480,33 +450,28 @@ def _make_fused_step_kernel(
                 sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members, heads
             )
             store(n_heads, b, nh_one_lane)
-        if ok and wp.static(not one_lane):
-            for t in range(lane, n * n_words, lanes):
-                store(members, base + t // n_words, t % n_words, wp.uint64(0))
+        if ok and wp.static(not one_lane):  # each word's positions of type REFLECTOR
+            for w in range(lane, n_words, lanes):
+                reflectors = wp.uint64(0)
+                for c in range(64 * w, wp.min(64 * w + 64, n)):
+                    if load(ctype, load(sorted_cand, base + c)) == REFLECTOR:
+                        reflectors = reflectors | (ONE << wp.uint64(c - 64 * w))
+                store(type_words, b, w, reflectors)
         if wp.static(not one_lane):
             barrier()
         if ok and wp.static(not one_lane):
-            # the lanes hold a chunk of sorted positions c and test them against each earlier
-            # position a at once; a vote gives the chunk's bits of a's row (lanes divides 64)
-            for lo in range(0, n, lanes):
-                c = lo + lane
-                ii = int(0)
-                if c < n:
-                    ii = load(sorted_cand, base + c)
-                mc = load(cm, ii)
-                Pc_inv = load(cP_inv, ii)
-                tc = load(ctype, ii)
-                w = lo // 64
-                shift = wp.uint64(lo - 64 * w)
-                for a in range(wp.min(n, lo + lanes) - 1):
-                    head = load(sorted_cand, base + a)
-                    hit = int(0)
-                    if c > a and c < n and tc == load(ctype, head):
-                        if merge_distance2(mc - load(cm, head), Pc_inv) <= merge_threshold:
-                            hit = 1
-                    bits = wp.uint64(lane_ballot(hit))
-                    if lane == 0 and bits != wp.uint64(0):
-                        store(members, base + a, w, load(members, base + a, w) | (bits << shift))
+            for t in range(lane, n * n_words, lanes):
+                a = t // n_words
+                w = t % n_words
+                # a merge needs equal types: visit only the word's positions on a's side of
+                # its reflector bits, about half of them (the type test still decides)
+                same_side = load(type_words, b, w)
+                if load(ctype, load(sorted_cand, base + a)) != REFLECTOR:
+                    same_side = ~same_side
+                row_word = merge_row_word(
+                    sorted_cand, base, a, w, n, cm, cP_inv, ctype, merge_threshold, same_side
+                )
+                store(members, base + a, w, row_word)
         barrier()
         if ok and wp.static(not one_lane) and lane == 0:
             store(n_heads, b, pick_heads(members, base, n, n_words, heads))

@@ -555,17 +555,6 @@ def test_fused_steps_alternate_two_output_sets_and_grow_them(block_dim: int) -> 
     assert rows[4] not in rows[:4]  # grown at step 4
 
 
-@pytest.mark.parametrize("block_dim", [3, 64])
-def test_a_lane_count_the_fused_kernel_cannot_run_is_refused(block_dim: int) -> None:
-    """The several-lane kernel's votes need one warp's lanes, a divisor of 64: others are
-    refused when the batch or the stepper is made, naming ``block_dim``."""
-    states, _, _ = dense_batch(2, 3, 2, seed=1)
-    with pytest.raises(ValueError, match="block_dim"):
-        kb.DeviceMixtureBatch.from_states(states, device=DEVICE, block_dim=block_dim)
-    with pytest.raises(ValueError, match="block_dim"):
-        kb.WarpBatchStepper(device=DEVICE, block_dim=block_dim)
-
-
 def test_assign_resets_a_batch_in_its_own_output_sets() -> None:
     """assign() puts another batch's state into the set that holds this one's: the next step
     equals numpy's first step from that state and writes the spare set (no new rows); a batch
