@@ -669,6 +669,22 @@ class FusedScratch:
             view = self._views[name] = (a, a.numpy())
         return view
 
+    def status_view(self, status: wp.array) -> np.ndarray:
+        """A step's status on the host, once its kernels are done: on CUDA copied into one
+        pinned array kept for the purpose (pinned memory is slow to allocate, and a copy into
+        it is ~20 us faster than ``numpy()``), on the CPU device a view."""
+        if wp.get_device(self.device).is_cpu:
+            return status.numpy()
+        pinned = self._arrays.get("status_pinned")
+        if pinned is None:
+            pinned = self._arrays["status_pinned"] = wp.empty(
+                2, dtype=wp.int32, device="cpu", pinned=True
+            )
+            self._views["status_pinned"] = (pinned, pinned.numpy())
+        wp.copy(pinned, status)
+        wp.synchronize_stream(wp.get_stream(self.device))
+        return self._views["status_pinned"][1]
+
     def padded_output(self, n: int) -> list[wp.array]:
         """The fused step's padded output rows (weights, means, covs, types, birth ids)."""
         return [self.get(name, n, dtype) for name, dtype in PADDED_OUTPUT]
@@ -782,11 +798,6 @@ class FusedStepBuffers:
         self.gated = _empty(detections, wp.int32, device)
         self._gated_view = self.gated
         self.status = wp.zeros(2, dtype=wp.int32, device=device)
-        is_cpu = wp.get_device(device).is_cpu
-        self._status_host = (
-            self.status if is_cpu else wp.empty(2, dtype=wp.int32, device="cpu", pinned=True)
-        )
-        self._status_view = self._status_host.numpy()
         self.launches = RecordedLaunches(device)
 
     def fits(self, rows: int, detections: int) -> bool:
@@ -799,12 +810,10 @@ class FusedStepBuffers:
             self._gated_view = self.gated[:detections]
         return DeviceStepOutput(self.posterior_count, self.birth_count, self._gated_view)
 
-    def read_status(self) -> tuple[int, int]:
+    def read_status(self, scratch: FusedScratch) -> tuple[int, int]:
         """(overflow, most candidates of a UE): waits for the step's kernels."""
-        if self._status_host is not self.status:
-            wp.copy(self._status_host, self.status)
-            wp.synchronize_stream(wp.get_stream(self.status.device))
-        return int(self._status_view[0]), int(self._status_view[1])
+        view = scratch.status_view(self.status)
+        return int(view[0]), int(view[1])
 
 
 class DeviceMixtureBatch:
@@ -1031,7 +1040,7 @@ class DeviceMixtureBatch:
 
         def attempt(cand_slot: int) -> tuple[int, int]:
             self._fused_attempt(ue, det_off, z, cand_slot, buffers)
-            result = buffers.read_status()
+            result = buffers.read_status(fused_scratch(self.device))
             stage("fused")
             return result
 
