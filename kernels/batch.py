@@ -649,7 +649,10 @@ class FusedScratch:
         self.device = device
         self._arrays: dict[str, wp.array] = {}
         self._views: dict[str, tuple[wp.array, np.ndarray]] = {}
+        # the list API's launches on the CPU device, and those of a batch's two output sets
+        # (kept here, not per set, so that a batch made per call replays them too)
         self.launches = RecordedLaunches(device)
+        self.set_launches = (RecordedLaunches(device), RecordedLaunches(device))
 
     def get(self, name: str, n: int, dtype: type, width: int = 0) -> wp.array:
         """At least n rows (of ``width`` columns when width > 0), contents undefined."""
@@ -779,15 +782,16 @@ def launch_fused_step(
 
 class FusedStepBuffers:
     """What a fused step of a :class:`DeviceMixtureBatch` writes: the new mixtures (rows for
-    ``rows`` components, offsets for ``num_ues``), the step's outputs and its status, plus
-    the step's recorded launches. A batch keeps two and alternates, so a step in the steady
-    state allocates nothing and re-packs only the kernel inputs that are new arrays (the
-    caller's UE positions and detections, when they are): the set a step writes held the
-    state of the step before last. On an H100 this cut the host's share of a step from
-    ~0.45 ms to ~0.14 ms (bench/RESULTS.md, session 24)."""
+    ``rows`` components, offsets for ``num_ues``), the step's outputs and its status. A batch
+    keeps two (``parity`` 0 and 1) and alternates, the set a step writes holding the state of
+    the step before last, and each parity has its recorded launches in the thread's scratch
+    (``FusedScratch.set_launches``). So a step in the steady state allocates nothing and
+    re-packs only the kernel inputs that are new arrays (the caller's UE positions and
+    detections, when they are). On an H100 this cut the host's share of a step from ~0.45
+    ms to ~0.14 ms (bench/RESULTS.md, session 24)."""
 
-    def __init__(self, num_ues: int, rows: int, detections: int, device: str) -> None:
-        self.rows, self.detections = rows, detections
+    def __init__(self, num_ues: int, rows: int, detections: int, device: str, parity: int) -> None:
+        self.rows, self.detections, self.parity = rows, detections, parity
         offsets = wp.zeros(num_ues + 1, dtype=wp.int32, device=device)
         self.mixtures = Mixtures.allocate(rows, offsets)
         # the inclusive scan's destination (a batch of no UEs has none)
@@ -798,7 +802,6 @@ class FusedStepBuffers:
         self.gated = _empty(detections, wp.int32, device)
         self._gated_view = self.gated
         self.status = wp.zeros(2, dtype=wp.int32, device=device)
-        self.launches = RecordedLaunches(device)
 
     def fits(self, rows: int, detections: int) -> bool:
         """Whether a step of ``rows`` output rows and ``detections`` detections fits."""
@@ -1035,8 +1038,9 @@ class DeviceMixtureBatch:
         n_out = self.num_ues * int(self.config.max_components) + 2 * n_det
         buffers = self._spare
         if buffers is None or not buffers.fits(n_out, n_det):
+            parity = 0 if self._written is None else 1 - self._written.parity
             buffers = FusedStepBuffers(self.num_ues, _headroom(n_out), n_det + n_det // 4,
-                                       self.device)  # fmt: skip
+                                       self.device, parity)  # fmt: skip
 
         def attempt(cand_slot: int) -> tuple[int, int]:
             self._fused_attempt(ue, det_off, z, cand_slot, buffers)
@@ -1063,7 +1067,8 @@ class DeviceMixtureBatch:
         J_max = int(c.max_components)
         n_out = B * J_max + 2 * n_det
         scratch = fused_scratch(d)
-        run = out.launches.launch
+        launches = scratch.set_launches[out.parity]
+        run = launches.launch
         out.status.zero_()
         slot = scratch.get("slot", B + 1, wp.int32)
         run(K.slot_kernel, B + 1, [det_off, J_max, slot])
@@ -1074,7 +1079,7 @@ class DeviceMixtureBatch:
         writes = [out.status, out.gated, *padded, out.posterior_count, out.birth_count,
                   out.total, next_ids]  # fmt: skip
         launch_fused_step(
-            scratch, c, self.block_dim, B, n_comp, n_det, cand_slot, reads, writes, out.launches
+            scratch, c, self.block_dim, B, n_comp, n_det, cand_slot, reads, writes, launches
         )
         new = out.mixtures
         if out.offsets_tail is not None:
