@@ -791,7 +791,7 @@ class FusedStepBuffers:
     ms to ~0.14 ms (bench/RESULTS.md, session 24)."""
 
     def __init__(self, num_ues: int, rows: int, detections: int, device: str, parity: int) -> None:
-        self.rows, self.detections, self.parity = rows, detections, parity
+        self.parity = parity
         offsets = wp.zeros(num_ues + 1, dtype=wp.int32, device=device)
         self.mixtures = Mixtures.allocate(rows, offsets)
         # the inclusive scan's destination (a batch of no UEs has none)
@@ -805,7 +805,7 @@ class FusedStepBuffers:
 
     def fits(self, rows: int, detections: int) -> bool:
         """Whether a step of ``rows`` output rows and ``detections`` detections fits."""
-        return rows <= self.rows and detections <= self.detections
+        return rows <= self.mixtures.weights.shape[0] and detections <= self.gated.shape[0]
 
     def output(self, detections: int) -> DeviceStepOutput:
         """The step's outputs, ``gated`` cut to this step's detections."""
@@ -939,7 +939,7 @@ class DeviceMixtureBatch:
         src = other.mixtures
         n = src.weights.shape[0]
         held = self._written
-        if held is None or held.rows < n:
+        if held is None or not held.fits(n, 0):
             self.mixtures = Mixtures(*(wp.empty_like(a) for a in _mixture_arrays(src)))
             self._written = None
         else:

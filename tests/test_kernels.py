@@ -661,13 +661,8 @@ def test_device_step_redone_when_out_of_capacity() -> None:
     stepper = NumpyBatchStepper()
     for k in range(3):
         results = stepper.step(ref, ue, dets)
-        out = batch.step(*args)
-        np.testing.assert_array_equal(
-            out.posterior_count.numpy(), [len(r.posterior) for r in results]
-        )
-        for r, t in zip(ref, batch.to_states(), strict=True):
-            same_mixture(r.mixture, t.mixture)
-            assert (r.next_birth_id, r.steps) == (t.next_birth_id, t.steps)
+        same_step_output(batch.step(*args), results)
+        same_states(ref, batch)
         if k == 0:
             assert capacity.pairs >= sum(
                 len(s.mixture) * len(z) for s, z in zip(states, dets, strict=True)
