@@ -271,8 +271,8 @@ def stage_profile(
 
 
 def host_overhead(device: str, repeats: int) -> float:
-    """Step time of one UE with one component and one detection: launch and sync overhead
-    (the fused step)."""
+    """Step time of one UE with one component and one detection, inputs already on the
+    device: launch and sync overhead (the fused step, in its steady state)."""
     states, ue, dets = synthetic.dense_batch(1, 1, 1, seed=3)
     batch0 = kb.DeviceMixtureBatch.from_states(states, device=device, fused=True)
     off = np.array([0, 1], dtype=np.int32)
