@@ -171,7 +171,7 @@ def dense_10k_args(device: str) -> tuple[list[FilterState], tuple[wp.array, ...]
     return states, args
 
 
-def block_dim_sweep(device: str, repeats: int, block_dims=(32, 64, 128)) -> dict[int, float]:
+def block_dim_sweep(device: str, repeats: int, block_dims=(8, 16, 32)) -> dict[int, float]:
     """Seconds per fused B = 10 000, J = 50, M = 30 step by lanes per UE."""
     states, args = dense_10k_args(device)
     out = {}
@@ -206,7 +206,7 @@ def step_device_ms(
     return dict(sorted(per_kernel.items(), key=lambda kv: -kv[1]))
 
 
-def kernel_times(device: str, block_dims=(32, 64)) -> dict[int, dict[str, float]]:
+def kernel_times(device: str, block_dims=(16, 32)) -> dict[int, dict[str, float]]:
     """:func:`step_device_ms` of one fused B = 10 000 step by lanes per UE."""
     states, args = dense_10k_args(device)
     return {bd: step_device_ms(states, args, device, bd) for bd in block_dims}
@@ -378,7 +378,7 @@ def main() -> None:
     overhead = {d: host_overhead(d, 20) for d in warp_devices}
     stages = {} if args.quick else {d: stage_profile(10_000, 50, 30, d, 3) for d in extra}
     cpu_stages = {} if args.skip_cpu or args.quick else stage_profile(300, 50, 30, "cpu", 3)
-    lanes = (32, 64) if args.quick else (32, 64, 128)
+    lanes = (16, 32) if args.quick else (8, 16, 32)
     sweeps = {d: block_dim_sweep(d, 5, lanes) for d in extra}
     cuda = [d for d in extra if wp.get_device(d).is_cuda]
     kernels_ms = {d: kernel_times(d) for d in cuda}

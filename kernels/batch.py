@@ -867,6 +867,7 @@ class DeviceMixtureBatch:
         is_cuda = wp.get_device(self.device).is_cuda
         self.fused = fused
         self.block_dim = block_dim or (F.BLOCK_DIM_CUDA if is_cuda else 1)
+        F.check_block_dim(self.block_dim)
 
     @property
     def num_ues(self) -> int:
@@ -1170,6 +1171,8 @@ class WarpBatchStepper(FlatBatchStepper):
         self.parallel_reduce = parallel_reduce
         self.fused = fused
         self.block_dim = block_dim
+        if block_dim is not None:
+            F.check_block_dim(block_dim)
         self.capacity = StepCapacity()  # learnt over calls
         self._on_host = fused and wp.get_device(self.device).is_cpu
         init_warp()

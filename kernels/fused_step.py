@@ -1,4 +1,4 @@
-# ruff: noqa: UP018, RUF046  (Warp needs int(0) to declare a variable mutated in a dynamic loop)
+# ruff: noqa: UP018, RUF046, F811  (Warp needs int(0) to declare a variable mutated in a dynamic loop; lane_shuffle is a Warp overload, one per dtype)
 """The whole EK-PHD step of a UE in one block: one launch for a ragged batch of UEs (float64).
 
 ``fused_step_kernel`` (several lanes, CUDA) and ``fused_step_kernel_one_lane`` (block_dim 1,
@@ -42,6 +42,7 @@ from radarmap.kernels.phd_kernels import (
     MERGE_WORDS,
     ONE,
     REFLECTOR,
+    MergeWords,
     advance_ue,
     birth_component,
     cap_keep,
@@ -56,6 +57,7 @@ from radarmap.kernels.phd_kernels import (
     lowest_bit,
     mahalanobis2,
     mat22d,
+    merge_distance2,
     merge_row_word,
     overflowed,
     pick_heads,
@@ -76,13 +78,184 @@ GATE_WORDS = wp.constant(_GATE_WORDS)  # 64-bit gate words per component
 MAX_DETECTIONS = wp.constant(64 * _GATE_WORDS)  # per UE: one gate bit per detection
 GATE_SCREEN_MARGIN = wp.constant(wp.float64(1.0 + 1e-6))  # see stage 1
 BLOCK_DIM_CUDA = 32  # lanes per UE on CUDA: best of 32-256 on an H100 without tiles (dc87a5b)
+LANE_COUNTS = (1, 2, 4, 8, 16, 32)  # one warp's (the votes), dividing a 64-bit merge word
+MERGE_CHUNKS = wp.constant(3)  # sorted candidates per lane in lane_greedy_heads' registers
 # Registers per thread of the several-lane kernel (__maxnreg__): 72 made the B = 10 000 kernel
 # 7 % faster on an H100 than none (128 used) in bench_filter_step's sweep of 48-128
 CUDA_MAX_REGISTERS = 72
 
 
+def check_block_dim(block_dim: int) -> None:
+    """Refuse a number of lanes per UE that the fused kernels cannot run (LANE_COUNTS)."""
+    if block_dim not in LANE_COUNTS:
+        raise ValueError(f"block_dim: the fused step runs {LANE_COUNTS} lanes, got {block_dim}")
+
+
 @wp.func_native("WP_TILE_SYNC();")
 def barrier(): ...
+
+
+# Votes and shuffles of the block's lanes (one warp: at most 32, every one of which must reach
+# the call). On the CPU, where the lanes are fibers of one thread taking turns at barriers
+# (warp.config.enable_cpu_blocks), they pass through a static array: CPU launches of the fused
+# kernel are serialised (batch._cpu_tile_launch). The first barrier keeps a fast fiber from
+# overwriting a value that a slow one has yet to read.
+_LANE_MASK = "blockDim.x >= 32 ? 0xffffffffu : (1u << blockDim.x) - 1u"
+_CPU_EXCHANGE = """
+static {type} values[32];
+WP_TILE_SYNC();
+values[WP_TILE_THREAD_IDX] = {value};
+WP_TILE_SYNC();
+"""
+
+
+@wp.func_native(f"""
+#if defined(__CUDA_ARCH__)
+return __ballot_sync({_LANE_MASK}, pred);
+#else
+{_CPU_EXCHANGE.format(type="int", value="pred")}
+unsigned int mask = 0;
+for (int l = 0; l < WP_TILE_BLOCK_DIM; ++l)
+    mask |= (unsigned int)(values[l] != 0) << l;
+return mask;
+#endif
+""")
+def lane_ballot(pred: int) -> wp.uint32:
+    """Bit l: lane l's ``pred != 0`` (__ballot_sync)."""
+    ...
+
+
+@wp.func_native(f"""
+#if defined(__CUDA_ARCH__)
+int hi = __shfl_sync({_LANE_MASK}, __double2hiint(v), src);
+int lo = __shfl_sync({_LANE_MASK}, __double2loint(v), src);
+return __hiloint2double(hi, lo);
+#else
+{_CPU_EXCHANGE.format(type="double", value="v")}
+return values[src];
+#endif
+""")
+def lane_shuffle(v: f64, src: int) -> f64:
+    """Lane ``src``'s ``v`` (__shfl_sync)."""
+    ...
+
+
+@wp.func_native(f"""
+#if defined(__CUDA_ARCH__)
+return __shfl_sync({_LANE_MASK}, v, src);
+#else
+{_CPU_EXCHANGE.format(type="int", value="v")}
+return values[src];
+#endif
+""")
+def lane_shuffle(v: int, src: int) -> int:
+    """Lane ``src``'s ``v`` (__shfl_sync)."""
+    ...
+
+
+@wp.func
+def lowest_bit32(word: wp.uint32) -> int:
+    """The index of the lowest set bit of a nonzero 32-bit word."""
+    return wp.bit_count((word & (wp.uint32(0) - word)) - wp.uint32(1))
+
+
+ChunkF = wp.types.vector(length=MERGE_CHUNKS, dtype=f64)
+ChunkI = wp.types.vector(length=MERGE_CHUNKS, dtype=i32)
+ChunkU = wp.types.vector(length=MERGE_CHUNKS, dtype=wp.uint32)
+
+
+@wp.func
+def lane_greedy_heads(
+    sorted_cand: wp.array(dtype=i32),
+    base: int,
+    n: int,
+    cm: wp.array(dtype=vec2d),
+    cP_inv: wp.array(dtype=mat22d),
+    ctype: wp.array(dtype=i32),
+    merge_threshold: f64,
+    rows: wp.array2d(dtype=wp.uint64),
+    heads: wp.array(dtype=i32),
+    lane: int,
+    lanes: int,
+) -> int:
+    """phd_kernels.greedy_heads by the ``lanes`` lanes of one warp for n <= MERGE_CHUNKS x
+    lanes sorted candidates, each lane returning the number of heads. Lane l keeps sorted
+    positions s lanes + l (chunk s) in registers: mean, inverse covariance, type. Every lane
+    holds the unabsorbed set, a 32-bit word per chunk. The head a is its lowest position; its
+    lane shuffles a's mean and type to all, each lane tests its unabsorbed positions of a's
+    type, (m_c - m_a)^T P_c^-1 (m_c - m_a) <= U, and a vote per chunk gives a's members.
+    Lane 0 writes heads[base + h] and a's member row (64-bit words over sorted positions).
+
+    So a head costs a shuffle, one gate test per lane and chunk, and a vote: nothing is read
+    from memory inside the greedy loop, which the merge rows' dependent loads made
+    latency-bound (bench/RESULTS.md, session 25). Every lane must call it."""
+    mx = ChunkF()
+    my = ChunkF()
+    p00 = ChunkF()
+    p01 = ChunkF()
+    p10 = ChunkF()
+    p11 = ChunkF()
+    tc = ChunkI()
+    free = ChunkU()
+    for s in range(wp.static(MERGE_CHUNKS)):
+        c = s * lanes + lane
+        valid = int(0)
+        if c < n:
+            ii = load(sorted_cand, base + c)
+            m = load(cm, ii)
+            Pi = load(cP_inv, ii)
+            mx[s] = m[0]
+            my[s] = m[1]
+            p00[s] = Pi[0, 0]
+            p01[s] = Pi[0, 1]
+            p10[s] = Pi[1, 0]
+            p11[s] = Pi[1, 1]
+            tc[s] = load(ctype, ii)
+            valid = 1
+        free[s] = lane_ballot(valid)
+    h = int(0)
+    while True:
+        s_a = int(-1)  # the lowest unabsorbed position: chunk s_a, lane l_a
+        l_a = int(0)
+        for s in range(wp.static(MERGE_CHUNKS - 1), -1, -1):
+            if free[s] != wp.uint32(0):
+                s_a = s
+                l_a = lowest_bit32(free[s])
+        if s_a < 0:
+            break
+        hx = f64(0.0)
+        hy = f64(0.0)
+        ht = int(0)
+        for s in range(wp.static(MERGE_CHUNKS)):
+            if s == s_a:
+                hx = mx[s]
+                hy = my[s]
+                ht = tc[s]
+                free[s] = free[s] & ~(wp.uint32(1) << wp.uint32(l_a))
+        hx = lane_shuffle(hx, l_a)
+        hy = lane_shuffle(hy, l_a)
+        ht = lane_shuffle(ht, l_a)
+        a = s_a * lanes + l_a
+        row = MergeWords()
+        for s in range(wp.static(MERGE_CHUNKS)):
+            if free[s] != wp.uint32(0):  # the same for every lane, so all of them vote
+                hit = int(0)
+                if ((free[s] >> wp.uint32(lane)) & wp.uint32(1)) != wp.uint32(0) and tc[s] == ht:
+                    d = vec2d(mx[s] - hx, my[s] - hy)
+                    P_inv = mat22d(p00[s], p01[s], p10[s], p11[s])
+                    if merge_distance2(d, P_inv) <= merge_threshold:
+                        hit = 1
+                members = lane_ballot(hit)
+                free[s] = free[s] & ~members
+                for w in range(wp.static(MERGE_WORDS)):
+                    if (s * lanes) // 64 == w:
+                        row[w] = row[w] | (wp.uint64(members) << wp.uint64((s * lanes) % 64))
+        if lane == 0:
+            store(heads, base + h, a)
+            for w in range(wp.static(MERGE_WORDS)):
+                store(rows, base + a, w, row[w])
+        h = h + 1
+    return h
 
 
 @wp.func
@@ -450,7 +623,25 @@ def _make_fused_step_kernel(
                 sorted_cand, base, n, n_words, cm, cP_inv, ctype, merge_threshold, members, heads
             )
             store(n_heads, b, nh_one_lane)
-        if ok and wp.static(not one_lane):  # each word's positions of type REFLECTOR
+        in_registers = n <= MERGE_CHUNKS * lanes  # the same for every lane of the block
+        if ok and wp.static(not one_lane) and in_registers:
+            nh_lanes = lane_greedy_heads(
+                sorted_cand,
+                base,
+                n,
+                cm,
+                cP_inv,
+                ctype,
+                merge_threshold,
+                members,
+                heads,
+                lane,
+                lanes,
+            )
+            if lane == 0:
+                store(n_heads, b, nh_lanes)
+        ok_rows = ok and not in_registers  # more candidates: the merge rows, then the heads
+        if ok_rows and wp.static(not one_lane):  # each word's positions of type REFLECTOR
             for w in range(lane, n_words, lanes):
                 reflectors = wp.uint64(0)
                 for c in range(64 * w, wp.min(64 * w + 64, n)):
@@ -459,7 +650,7 @@ def _make_fused_step_kernel(
                 store(type_words, b, w, reflectors)
         if wp.static(not one_lane):
             barrier()
-        if ok and wp.static(not one_lane):
+        if ok_rows and wp.static(not one_lane):
             for t in range(lane, n * n_words, lanes):
                 a = t // n_words
                 w = t % n_words
@@ -473,7 +664,7 @@ def _make_fused_step_kernel(
                 )
                 store(members, base + a, w, row_word)
         barrier()
-        if ok and wp.static(not one_lane) and lane == 0:
+        if ok_rows and wp.static(not one_lane) and lane == 0:
             store(n_heads, b, pick_heads(members, base, n, n_words, heads))
         barrier()
 

@@ -350,6 +350,105 @@ def test_merge_rows_equal_the_exact_gate() -> None:
     assert want.sum() > 100 and (want & outside_round).sum() > 20
 
 
+@wp.kernel
+def _lane_greedy_kernel(
+    n_cand: wp.array(dtype=wp.int32),
+    slot: int,
+    sorted_cand: wp.array(dtype=wp.int32),
+    cm: wp.array(dtype=wp.vec2d),
+    cP_inv: wp.array(dtype=wp.mat22d),
+    ctype: wp.array(dtype=wp.int32),
+    merge_threshold: wp.float64,
+    rows: wp.array2d(dtype=wp.uint64),
+    heads: wp.array(dtype=wp.int32),
+    n_heads: wp.array(dtype=wp.int32),
+):
+    b, lane = wp.tid()
+    h = fused_step.lane_greedy_heads(
+        sorted_cand,
+        b * slot,
+        n_cand[b],
+        cm,
+        cP_inv,
+        ctype,
+        merge_threshold,
+        rows,
+        heads,
+        lane,
+        wp.block_dim(),
+    )
+    n_heads[b * wp.block_dim() + lane] = h  # every lane's count
+
+
+@wp.kernel
+def _one_lane_greedy_kernel(
+    n_cand: wp.array(dtype=wp.int32),
+    slot: int,
+    sorted_cand: wp.array(dtype=wp.int32),
+    cm: wp.array(dtype=wp.vec2d),
+    cP_inv: wp.array(dtype=wp.mat22d),
+    ctype: wp.array(dtype=wp.int32),
+    merge_threshold: wp.float64,
+    rows: wp.array2d(dtype=wp.uint64),
+    heads: wp.array(dtype=wp.int32),
+    n_heads: wp.array(dtype=wp.int32),
+):
+    b = wp.tid()
+    n = n_cand[b]
+    n_heads[b] = K.greedy_heads(
+        sorted_cand, b * slot, n, (n + 63) // 64, cm, cP_inv, ctype, merge_threshold, rows, heads
+    )
+
+
+@pytest.mark.parametrize("lanes", [4, 8, 32])
+def test_lane_greedy_heads_equal_the_one_lane_greedy(lanes: int) -> None:
+    """fused_step.lane_greedy_heads (the lanes' registers, shuffles and votes) against
+    phd_kernels.greedy_heads (one lane): the same heads in the same order and the same member
+    rows, for UEs of 0 to MERGE_CHUNKS x lanes sorted candidates (a shuffled order of their
+    rows) with elongated, correlated covariances, every lane returning the head count."""
+    rng = np.random.default_rng(lanes)
+    limit = int(fused_step.MERGE_CHUNKS) * lanes
+    sizes = np.array([0, 1, 2, limit, limit - 1, *rng.integers(3, limit, 20)], dtype=np.int32)
+    B, slot, U = len(sizes), limit, 4.0
+    angle = rng.uniform(0.0, np.pi, B * slot)
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.stack([c, -s, s, c], 1).reshape(-1, 2, 2)
+    scales = np.stack([rng.uniform(0.05, 1.0, B * slot), rng.uniform(1e-3, 0.05, B * slot)], 1)
+    covs = rot @ (scales[:, :, None] * np.eye(2)) @ np.swapaxes(rot, 1, 2)
+    order = np.concatenate([b * slot + rng.permutation(slot) for b in range(B)])
+    inputs = [
+        wp.array(sizes, dtype=wp.int32, device=DEVICE),
+        slot,
+        wp.array(order.astype(np.int32), dtype=wp.int32, device=DEVICE),
+        wp.array(rng.uniform(-1.5, 1.5, (B * slot, 2)), dtype=wp.vec2d, device=DEVICE),
+        wp.array(np.linalg.inv(covs), dtype=wp.mat22d, device=DEVICE),
+        wp.array(rng.integers(0, 2, B * slot).astype(np.int32), dtype=wp.int32, device=DEVICE),
+        U,
+    ]
+
+    def run(kernel, block_dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rows = wp.zeros((B * slot, K.MERGE_WORDS), dtype=wp.uint64, device=DEVICE)
+        heads = wp.full(B * slot, -1, dtype=wp.int32, device=DEVICE)
+        n_heads = wp.zeros(B * block_dim, dtype=wp.int32, device=DEVICE)
+        args = [*inputs, rows, heads, n_heads]
+        if block_dim == 1:
+            wp.launch(kernel, B, args, device=DEVICE)
+        else:
+            with kb._cpu_tile_launch:
+                wp.launch_tiled(kernel, dim=[B], inputs=args, block_dim=block_dim, device=DEVICE)
+        return rows.numpy(), heads.numpy(), n_heads.numpy().reshape(B, block_dim)
+
+    want_rows, want_heads, want_n = run(_one_lane_greedy_kernel, 1)
+    got_rows, got_heads, got_n = run(_lane_greedy_kernel, lanes)
+    assert (got_n == want_n).all()
+    for b in range(B):
+        h = want_heads[b * slot : b * slot + want_n[b, 0]]
+        np.testing.assert_array_equal(got_heads[b * slot : b * slot + len(h)], h)
+        np.testing.assert_array_equal(got_rows[b * slot + h], want_rows[b * slot + h])
+    merged = sizes - want_n[:, 0]
+    assert merged.sum() > sizes.sum() // 10 and (merged > 0).sum() > B // 2
+
+
 def test_births_match_numpy() -> None:
     config = PhdConfig()
     rng = np.random.default_rng(5)
@@ -553,6 +652,17 @@ def test_fused_steps_alternate_two_output_sets_and_grow_them(block_dim: int) -> 
         rows.append(batch.mixtures.weights.ptr)
     assert rows[2] == rows[0] and rows[3] == rows[1] and rows[0] != rows[1]
     assert rows[4] not in rows[:4]  # grown at step 4
+
+
+@pytest.mark.parametrize("block_dim", [3, 64])
+def test_a_lane_count_the_fused_kernel_cannot_run_is_refused(block_dim: int) -> None:
+    """The several-lane kernel's votes need one warp's lanes, a divisor of 64: others are
+    refused when the batch or the stepper is made, naming ``block_dim``."""
+    states, _, _ = dense_batch(2, 3, 2, seed=1)
+    with pytest.raises(ValueError, match="block_dim"):
+        kb.DeviceMixtureBatch.from_states(states, device=DEVICE, block_dim=block_dim)
+    with pytest.raises(ValueError, match="block_dim"):
+        kb.WarpBatchStepper(device=DEVICE, block_dim=block_dim)
 
 
 def test_assign_resets_a_batch_in_its_own_output_sets() -> None:
