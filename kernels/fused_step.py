@@ -42,7 +42,6 @@ from radarmap.kernels.phd_kernels import (
     MERGE_WORDS,
     ONE,
     REFLECTOR,
-    MergeWords,
     advance_ue,
     birth_component,
     cap_keep,
@@ -162,6 +161,9 @@ def lowest_bit32(word: wp.uint32) -> int:
 ChunkF = wp.types.vector(length=MERGE_CHUNKS, dtype=f64)
 ChunkI = wp.types.vector(length=MERGE_CHUNKS, dtype=i32)
 ChunkU = wp.types.vector(length=MERGE_CHUNKS, dtype=wp.uint32)
+ChunkU64 = wp.types.vector(length=MERGE_CHUNKS, dtype=wp.uint64)
+# 64-bit words of a member row in lane_greedy_heads: its positions are below 32 MERGE_CHUNKS
+ROW_WORDS = wp.constant((32 * MERGE_CHUNKS + 63) // 64)
 
 
 @wp.func
@@ -197,6 +199,8 @@ def lane_greedy_heads(
     p11 = ChunkF()
     tc = ChunkI()
     free = ChunkU()
+    low_word = ChunkU64()  # chunk s's bits in word 0 of a row (all ones) or word 1 (zero)
+    shift = ChunkU64()  # and their place in it (lanes divides 64)
     for s in range(wp.static(MERGE_CHUNKS)):
         c = s * lanes + lane
         valid = int(0)
@@ -213,47 +217,54 @@ def lane_greedy_heads(
             tc[s] = load(ctype, ii)
             valid = 1
         free[s] = lane_ballot(valid)
+        if s * lanes < 64:
+            low_word[s] = ~wp.uint64(0)
+        shift[s] = wp.uint64((s * lanes) & 63)
+    lane_bit = wp.uint32(1) << wp.uint32(lane)
     h = int(0)
     while True:
-        s_a = int(-1)  # the lowest unabsorbed position: chunk s_a, lane l_a
+        # the lowest unabsorbed position (chunk s_a, lane l_a) and, in every lane, its own
+        # registers of that chunk: l_a's are the head's
+        s_a = int(-1)
         l_a = int(0)
+        hx = f64(0.0)
+        hy = f64(0.0)
+        ht = int(0)
         for s in range(wp.static(MERGE_CHUNKS - 1), -1, -1):
             if free[s] != wp.uint32(0):
                 s_a = s
                 l_a = lowest_bit32(free[s])
-        if s_a < 0:
-            break
-        hx = f64(0.0)
-        hy = f64(0.0)
-        ht = int(0)
-        for s in range(wp.static(MERGE_CHUNKS)):
-            if s == s_a:
                 hx = mx[s]
                 hy = my[s]
                 ht = tc[s]
-                free[s] = free[s] & ~(wp.uint32(1) << wp.uint32(l_a))
+        if s_a < 0:
+            break
         hx = lane_shuffle(hx, l_a)
         hy = lane_shuffle(hy, l_a)
         ht = lane_shuffle(ht, l_a)
-        a = s_a * lanes + l_a
-        row = MergeWords()
+        row0 = wp.uint64(0)
+        row1 = wp.uint64(0)
         for s in range(wp.static(MERGE_CHUNKS)):
+            if s == s_a:
+                free[s] = free[s] & ~(wp.uint32(1) << wp.uint32(l_a))
             if free[s] != wp.uint32(0):  # the same for every lane, so all of them vote
                 hit = int(0)
-                if ((free[s] >> wp.uint32(lane)) & wp.uint32(1)) != wp.uint32(0) and tc[s] == ht:
+                if (free[s] & lane_bit) != wp.uint32(0) and tc[s] == ht:
                     d = vec2d(mx[s] - hx, my[s] - hy)
                     P_inv = mat22d(p00[s], p01[s], p10[s], p11[s])
                     if merge_distance2(d, P_inv) <= merge_threshold:
                         hit = 1
                 members = lane_ballot(hit)
                 free[s] = free[s] & ~members
-                for w in range(wp.static(MERGE_WORDS)):
-                    if (s * lanes) // 64 == w:
-                        row[w] = row[w] | (wp.uint64(members) << wp.uint64((s * lanes) % 64))
+                bits = wp.uint64(members) << shift[s]
+                row0 = row0 | (bits & low_word[s])
+                row1 = row1 | (bits & ~low_word[s])
         if lane == 0:
+            a = s_a * lanes + l_a
             store(heads, base + h, a)
-            for w in range(wp.static(MERGE_WORDS)):
-                store(rows, base + a, w, row[w])
+            store(rows, base + a, 0, row0)
+            if wp.static(ROW_WORDS > 1):
+                store(rows, base + a, 1, row1)
         h = h + 1
     return h
 
