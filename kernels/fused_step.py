@@ -167,6 +167,47 @@ ROW_WORDS = wp.constant((32 * MERGE_CHUNKS + 63) // 64)
 
 
 @wp.func
+def lane_weight_ranks(
+    cw: wp.array(dtype=f64),
+    base: int,
+    n_cand: int,
+    prune_threshold: f64,
+    sorted_cand: wp.array(dtype=i32),
+    lane: int,
+    lanes: int,
+) -> int:
+    """Stage 4 (prune_rank_kernel's stable sort by weight, descending) by the ``lanes`` lanes
+    of one warp for n_cand <= MERGE_CHUNKS x lanes candidate rows from ``base``, each lane
+    returning the number kept (w >= the prune threshold). Lane l keeps the weights of rows
+    s lanes + l in registers; each kept weight in turn is shuffled to all, and each lane
+    counts, for its rows, the kept ones heavier or as heavy and earlier (weight_rank): its
+    rank, at which it writes sorted_cand. Every lane must call it."""
+    w = ChunkF()
+    rank = ChunkI()
+    n = int(0)
+    for s in range(wp.static(MERGE_CHUNKS)):
+        kept = int(0)
+        if s * lanes + lane < n_cand:
+            w[s] = load(cw, base + s * lanes + lane)
+            if w[s] >= prune_threshold:
+                kept = 1
+        n = n + wp.bit_count(lane_ballot(kept))
+    for s_e in range(wp.static(MERGE_CHUNKS)):
+        for l_e in range(wp.min(lanes, n_cand - s_e * lanes)):
+            e = s_e * lanes + l_e
+            w_e = lane_shuffle(w[s_e], l_e)
+            if w_e >= prune_threshold:  # the same for every lane
+                for s in range(wp.static(MERGE_CHUNKS)):
+                    if w_e > w[s] or (w_e == w[s] and e < s * lanes + lane):
+                        rank[s] = rank[s] + 1
+    for s in range(wp.static(MERGE_CHUNKS)):
+        c = s * lanes + lane
+        if c < n_cand and w[s] >= prune_threshold:
+            store(sorted_cand, base + rank[s], base + c)
+    return n
+
+
+@wp.func
 def lane_greedy_heads(
     sorted_cand: wp.array(dtype=i32),
     base: int,
@@ -610,11 +651,13 @@ def _make_fused_step_kernel(
         ok = ok and wp.static(last_stage >= 4)
         # 4. prune and sort by weight, stable, descending (prune_rank_kernel): sorted_cand holds
         # candidate rows; one lane (the CPU) merge-sorts, O(n log n), several lanes rank in
-        # parallel, O(n) each
+        # parallel, O(n) each, from their registers (lane_weight_ranks) when the rows fit
         end = base + n_cand
         n = int(0)
         if ok and wp.static(one_lane):
             n = sort_by_weight(cw, base, end, prune_threshold, sorted_cand, heads)
+        elif ok and n_cand <= MERGE_CHUNKS * lanes:
+            n = lane_weight_ranks(cw, base, n_cand, prune_threshold, sorted_cand, lane, lanes)
         elif ok:
             for e in range(base, end):
                 if load(cw, e) >= prune_threshold:

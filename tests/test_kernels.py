@@ -226,6 +226,60 @@ def test_sort_by_weight_is_numpys_stable_argsort() -> None:
         np.testing.assert_array_equal(got[b, : len(expect)], expect)
 
 
+@wp.kernel
+def _lane_rank_kernel(
+    cw: wp.array(dtype=wp.float64),
+    n_cand: wp.array(dtype=wp.int32),
+    slot: int,
+    threshold: wp.float64,
+    order: wp.array(dtype=wp.int32),
+    kept: wp.array(dtype=wp.int32),
+):
+    b, lane = wp.tid()
+    n = fused_step.lane_weight_ranks(
+        cw, b * slot, n_cand[b], threshold, order, lane, wp.block_dim()
+    )
+    kept[b * wp.block_dim() + lane] = n  # every lane's count
+
+
+@pytest.mark.parametrize("lanes", [4, 8, 32])
+def test_lane_weight_ranks_are_numpys_stable_argsort(lanes: int) -> None:
+    """fused_step.lane_weight_ranks (weights in the lanes' registers, shuffled in turn): the
+    kept candidates in numpy's stable order by weight descending, for 0 to MERGE_CHUNKS x
+    lanes rows, with ties and pruned rows, every lane returning the kept count."""
+    rng = np.random.default_rng(lanes)
+    slot = int(fused_step.MERGE_CHUNKS) * lanes
+    n_cand = np.r_[0, 1, 2, lanes, lanes + 1, slot - 1, slot, rng.integers(0, slot, 20)]
+    weights = rng.choice([1e-6, 0.01, 0.25, 0.5, 0.9], size=(len(n_cand), slot))
+    weights[5:] += rng.choice([0.0, 1e-3], size=(len(n_cand) - 5, slot))  # some distinct
+    threshold = 1e-5
+    order = wp.full(weights.size, -1, dtype=wp.int32, device=DEVICE)
+    kept = wp.zeros(len(n_cand) * lanes, dtype=wp.int32, device=DEVICE)
+    inputs = [
+        wp.array(weights.ravel(), dtype=wp.float64, device=DEVICE),
+        wp.array(n_cand.astype(np.int32), dtype=wp.int32, device=DEVICE),
+        slot,
+        threshold,
+        order,
+        kept,
+    ]
+    with kb._cpu_tile_launch:
+        wp.launch_tiled(
+            _lane_rank_kernel, dim=[len(n_cand)], inputs=inputs, block_dim=lanes, device=DEVICE
+        )
+    got = order.numpy().reshape(len(n_cand), slot)
+    got_kept = kept.numpy().reshape(len(n_cand), lanes)
+    pruned = 0
+    for b, n in enumerate(n_cand):
+        w = weights[b, :n]
+        idx = np.flatnonzero(w >= threshold)
+        expect = b * slot + idx[np.argsort(-w[idx], kind="stable")]
+        assert (got_kept[b] == len(expect)).all()
+        np.testing.assert_array_equal(got[b, : len(expect)], expect)
+        pruned += n - len(expect)
+    assert pruned > n_cand.sum() // 20
+
+
 def test_wrap_angle_at_the_seam() -> None:
     """Detections and components on both sides of azimuth +-pi wrap like numpy's."""
     ue = np.zeros((1, 2))
