@@ -235,7 +235,7 @@ def cut_kernel_times(device: str, last_stage: int) -> dict[str, float]:
 
 
 def register_cap_sweep(
-    device: str, repeats: int, caps: tuple[int | None, ...] = (None, 56, 64, 72, 80, 96)
+    device: str, repeats: int, caps: tuple[int | None, ...] = (None, 72, 80, 96, 112, 128)
 ) -> dict[str, float]:
     """Device milliseconds of the fused kernel in one B = 10 000, J = 50, M = 30 step (32
     lanes) by its register cap per thread (``None``: the compiler's choice), medians of

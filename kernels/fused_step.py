@@ -12,10 +12,13 @@ stages:
    (row-major); then lanes over detections j: the denominator lambda_c + the sum of j's
    masses (gated i, in order);
 3. lanes over components: the missed copy, then the posterior of each gated pair;
-4. lanes over candidates: prune and rank by weight (stable, descending; one lane sorts);
-5. lanes over (candidate, 64-bit word): the merge-gate bit rows (tested against the candidates
-   of its own type only); one lane picks the heads (one lane alone: both in one greedy pass,
-   gating a head only against the unabsorbed);
+4. lanes over candidates: prune and rank by weight (stable, descending; one lane sorts); up
+   to MERGE_CHUNKS x lanes candidates, from the lanes' registers (lane_weight_ranks);
+5. the greedy merge: up to MERGE_CHUNKS x lanes candidates from the lanes' registers, a head
+   at a time (lane_greedy_heads: a shuffle and one vote per chunk); more, lanes over
+   (candidate, 64-bit word): the merge-gate bit rows (tested against the candidates of its
+   own type only), then one lane picks the heads; one lane alone (the CPU) does both in one
+   greedy pass, gating a head only against the unabsorbed;
 6. lanes over clusters: moment matching, the cap, the write to UE b's padded output slot;
 7. lanes over detections: births of the ungated detections after the posterior.
 
@@ -42,6 +45,7 @@ from radarmap.kernels.phd_kernels import (
     MERGE_WORDS,
     ONE,
     REFLECTOR,
+    MergeWords,
     advance_ue,
     birth_component,
     cap_keep,
@@ -79,9 +83,10 @@ GATE_SCREEN_MARGIN = wp.constant(wp.float64(1.0 + 1e-6))  # see stage 1
 BLOCK_DIM_CUDA = 32  # lanes per UE on CUDA: best of 32-256 on an H100 without tiles (dc87a5b)
 LANE_COUNTS = (1, 2, 4, 8, 16, 32)  # one warp's (the votes), dividing a 64-bit merge word
 MERGE_CHUNKS = wp.constant(3)  # sorted candidates per lane in lane_greedy_heads' registers
-# Registers per thread of the several-lane kernel (__maxnreg__): 72 made the B = 10 000 kernel
-# 7 % faster on an H100 than none (128 used) in bench_filter_step's sweep of 48-128
-CUDA_MAX_REGISTERS = 72
+# Registers per thread of the several-lane kernel (__maxnreg__): the lanes' candidates of
+# stages 4-5 need more than the 72 that suited the kernel before them (0.531 against 0.506 ms
+# at 128 for B = 10 000 on an H100, bench/RESULTS.md session 25); bench_filter_step sweeps it
+CUDA_MAX_REGISTERS = 128
 
 
 def check_block_dim(block_dim: int) -> None:
@@ -161,9 +166,6 @@ def lowest_bit32(word: wp.uint32) -> int:
 ChunkF = wp.types.vector(length=MERGE_CHUNKS, dtype=f64)
 ChunkI = wp.types.vector(length=MERGE_CHUNKS, dtype=i32)
 ChunkU = wp.types.vector(length=MERGE_CHUNKS, dtype=wp.uint32)
-ChunkU64 = wp.types.vector(length=MERGE_CHUNKS, dtype=wp.uint64)
-# 64-bit words of a member row in lane_greedy_heads: its positions are below 32 MERGE_CHUNKS
-ROW_WORDS = wp.constant((32 * MERGE_CHUNKS + 63) // 64)
 
 
 @wp.func
@@ -240,8 +242,6 @@ def lane_greedy_heads(
     p11 = ChunkF()
     tc = ChunkI()
     free = ChunkU()
-    low_word = ChunkU64()  # chunk s's bits in word 0 of a row (all ones) or word 1 (zero)
-    shift = ChunkU64()  # and their place in it (lanes divides 64)
     for s in range(wp.static(MERGE_CHUNKS)):
         c = s * lanes + lane
         valid = int(0)
@@ -258,54 +258,47 @@ def lane_greedy_heads(
             tc[s] = load(ctype, ii)
             valid = 1
         free[s] = lane_ballot(valid)
-        if s * lanes < 64:
-            low_word[s] = ~wp.uint64(0)
-        shift[s] = wp.uint64((s * lanes) & 63)
-    lane_bit = wp.uint32(1) << wp.uint32(lane)
     h = int(0)
     while True:
-        # the lowest unabsorbed position (chunk s_a, lane l_a) and, in every lane, its own
-        # registers of that chunk: l_a's are the head's
-        s_a = int(-1)
+        s_a = int(-1)  # the lowest unabsorbed position: chunk s_a, lane l_a
         l_a = int(0)
-        hx = f64(0.0)
-        hy = f64(0.0)
-        ht = int(0)
         for s in range(wp.static(MERGE_CHUNKS - 1), -1, -1):
             if free[s] != wp.uint32(0):
                 s_a = s
                 l_a = lowest_bit32(free[s])
+        if s_a < 0:
+            break
+        hx = f64(0.0)
+        hy = f64(0.0)
+        ht = int(0)
+        for s in range(wp.static(MERGE_CHUNKS)):
+            if s == s_a:
                 hx = mx[s]
                 hy = my[s]
                 ht = tc[s]
-        if s_a < 0:
-            break
+                free[s] = free[s] & ~(wp.uint32(1) << wp.uint32(l_a))
         hx = lane_shuffle(hx, l_a)
         hy = lane_shuffle(hy, l_a)
         ht = lane_shuffle(ht, l_a)
-        row0 = wp.uint64(0)
-        row1 = wp.uint64(0)
+        a = s_a * lanes + l_a
+        row = MergeWords()
         for s in range(wp.static(MERGE_CHUNKS)):
-            if s == s_a:
-                free[s] = free[s] & ~(wp.uint32(1) << wp.uint32(l_a))
             if free[s] != wp.uint32(0):  # the same for every lane, so all of them vote
                 hit = int(0)
-                if (free[s] & lane_bit) != wp.uint32(0) and tc[s] == ht:
+                if ((free[s] >> wp.uint32(lane)) & wp.uint32(1)) != wp.uint32(0) and tc[s] == ht:
                     d = vec2d(mx[s] - hx, my[s] - hy)
                     P_inv = mat22d(p00[s], p01[s], p10[s], p11[s])
                     if merge_distance2(d, P_inv) <= merge_threshold:
                         hit = 1
                 members = lane_ballot(hit)
                 free[s] = free[s] & ~members
-                bits = wp.uint64(members) << shift[s]
-                row0 = row0 | (bits & low_word[s])
-                row1 = row1 | (bits & ~low_word[s])
+                for w in range(wp.static(MERGE_WORDS)):
+                    if (s * lanes) // 64 == w:
+                        row[w] = row[w] | (wp.uint64(members) << wp.uint64((s * lanes) % 64))
         if lane == 0:
-            a = s_a * lanes + l_a
             store(heads, base + h, a)
-            store(rows, base + a, 0, row0)
-            if wp.static(ROW_WORDS > 1):
-                store(rows, base + a, 1, row1)
+            for w in range(wp.static(MERGE_WORDS)):
+                store(rows, base + a, w, row[w])
         h = h + 1
     return h
 
