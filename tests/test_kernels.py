@@ -405,7 +405,8 @@ def test_merge_rows_equal_the_exact_gate() -> None:
 
 
 @wp.kernel
-def _lane_greedy_kernel(
+def _greedy_kernel(
+    one_lane: int,
     n_cand: wp.array(dtype=wp.int32),
     slot: int,
     sorted_cand: wp.array(dtype=wp.int32),
@@ -417,41 +418,20 @@ def _lane_greedy_kernel(
     heads: wp.array(dtype=wp.int32),
     n_heads: wp.array(dtype=wp.int32),
 ):
+    """UE b's heads by phd_kernels.greedy_heads (``one_lane``) or by the block's lanes
+    (fused_step.lane_greedy_heads, every lane's count written)."""
     b, lane = wp.tid()
-    h = fused_step.lane_greedy_heads(
-        sorted_cand,
-        b * slot,
-        n_cand[b],
-        cm,
-        cP_inv,
-        ctype,
-        merge_threshold,
-        rows,
-        heads,
-        lane,
-        wp.block_dim(),
-    )
-    n_heads[b * wp.block_dim() + lane] = h  # every lane's count
-
-
-@wp.kernel
-def _one_lane_greedy_kernel(
-    n_cand: wp.array(dtype=wp.int32),
-    slot: int,
-    sorted_cand: wp.array(dtype=wp.int32),
-    cm: wp.array(dtype=wp.vec2d),
-    cP_inv: wp.array(dtype=wp.mat22d),
-    ctype: wp.array(dtype=wp.int32),
-    merge_threshold: wp.float64,
-    rows: wp.array2d(dtype=wp.uint64),
-    heads: wp.array(dtype=wp.int32),
-    n_heads: wp.array(dtype=wp.int32),
-):
-    b = wp.tid()
     n = n_cand[b]
-    n_heads[b] = K.greedy_heads(
-        sorted_cand, b * slot, n, (n + 63) // 64, cm, cP_inv, ctype, merge_threshold, rows, heads
-    )
+    lanes = wp.block_dim()
+    if one_lane != 0:
+        words = (n + 63) // 64
+        n_heads[b] = K.greedy_heads(
+            sorted_cand, b * slot, n, words, cm, cP_inv, ctype, merge_threshold, rows, heads
+        )
+    else:
+        n_heads[b * lanes + lane] = fused_step.lane_greedy_heads(
+            sorted_cand, b * slot, n, cm, cP_inv, ctype, merge_threshold, rows, heads, lane, lanes
+        )
 
 
 @pytest.mark.parametrize("lanes", [4, 8, 32])
@@ -480,20 +460,19 @@ def test_lane_greedy_heads_equal_the_one_lane_greedy(lanes: int) -> None:
         U,
     ]
 
-    def run(kernel, block_dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def run(block_dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rows = wp.zeros((B * slot, K.MERGE_WORDS), dtype=wp.uint64, device=DEVICE)
         heads = wp.full(B * slot, -1, dtype=wp.int32, device=DEVICE)
         n_heads = wp.zeros(B * block_dim, dtype=wp.int32, device=DEVICE)
-        args = [*inputs, rows, heads, n_heads]
-        if block_dim == 1:
-            wp.launch(kernel, B, args, device=DEVICE)
-        else:
-            with kb._cpu_tile_launch:
-                wp.launch_tiled(kernel, dim=[B], inputs=args, block_dim=block_dim, device=DEVICE)
+        args = [int(block_dim == 1), *inputs, rows, heads, n_heads]
+        with kb._cpu_tile_launch:
+            wp.launch_tiled(
+                _greedy_kernel, dim=[B], inputs=args, block_dim=block_dim, device=DEVICE
+            )
         return rows.numpy(), heads.numpy(), n_heads.numpy().reshape(B, block_dim)
 
-    want_rows, want_heads, want_n = run(_one_lane_greedy_kernel, 1)
-    got_rows, got_heads, got_n = run(_lane_greedy_kernel, lanes)
+    want_rows, want_heads, want_n = run(1)
+    got_rows, got_heads, got_n = run(lanes)
     assert (got_n == want_n).all()
     for b in range(B):
         h = want_heads[b * slot : b * slot + want_n[b, 0]]
