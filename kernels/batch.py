@@ -1044,7 +1044,7 @@ class DeviceMixtureBatch:
                                        self.device, parity)  # fmt: skip
 
         def attempt(cand_slot: int) -> tuple[int, int]:
-            self._fused_attempt(ue, det_off, z, cand_slot, buffers)
+            self._fused_attempt(ue, det_off, z, cand_slot, n_out, buffers)
             result = buffers.read_status(fused_scratch(self.device))
             stage("fused")
             return result
@@ -1058,15 +1058,14 @@ class DeviceMixtureBatch:
         return buffers.output(n_det)
 
     def _fused_attempt(
-        self, ue: wp.array, det_off: wp.array, z: wp.array, cand_slot: int,
+        self, ue: wp.array, det_off: wp.array, z: wp.array, cand_slot: int, n_out: int,
         out: FusedStepBuffers,
     ) -> None:  # fmt: skip
-        """One try of :meth:`_fused_step` into ``out``; the state is only changed when
-        ``out.status[0]`` stays 0."""
+        """One try of :meth:`_fused_step` into ``out`` (``n_out`` padded output rows); the
+        state is only changed when ``out.status[0]`` stays 0."""
         d, c, B, mix = self.device, self.config, self.num_ues, self.mixtures
         n_comp, n_det = mix.weights.shape[0], z.shape[0]
         J_max = int(c.max_components)
-        n_out = B * J_max + 2 * n_det
         scratch = fused_scratch(d)
         launches = scratch.set_launches[out.parity]
         run = launches.launch

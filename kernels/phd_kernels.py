@@ -532,6 +532,19 @@ def sort_by_weight(
     return n
 
 
+@wp.func
+def cap_keep(sw: wp.array(dtype=f64), base: int, nh: int, h: int, max_components: int) -> int:
+    """1 when cluster h is among the J_max heaviest of its UE's nh (stable), else 0."""
+    rank = int(0)
+    if nh > max_components:
+        wc = load(sw, base + h)
+        for e in range(nh):
+            we = load(sw, base + e)
+            if we > wc or (we == wc and e < h):
+                rank = rank + 1
+    return wp.where(rank < max_components, 1, 0)
+
+
 @wp.kernel
 def reduce_kernel(
     cand_off: wp.array(dtype=i32),
@@ -630,16 +643,7 @@ def reduce_kernel(
     dst = out_off[b]
     kept = int(0)
     for c in range(n_clusters):
-        keep = n_clusters <= max_components
-        if not keep:
-            wc = sw[base + c]
-            rank = int(0)
-            for e in range(n_clusters):
-                we = sw[base + e]
-                if we > wc or (we == wc and e < c):
-                    rank = rank + 1
-            keep = rank < max_components
-        if keep:
+        if cap_keep(sw, base, n_clusters, c, max_components) != 0:
             ow[dst + kept] = sw[base + c]
             om[dst + kept] = sm[base + c]
             oP[dst + kept] = sP[base + c]
@@ -984,19 +988,6 @@ def merge_clusters_kernel(
     sw[k] = w
     sm[k] = m
     sP[k] = P
-
-
-@wp.func
-def cap_keep(sw: wp.array(dtype=f64), base: int, nh: int, h: int, max_components: int) -> int:
-    """1 when cluster h is among the J_max heaviest of its UE's nh (stable), else 0."""
-    rank = int(0)
-    if nh > max_components:
-        wc = load(sw, base + h)
-        for e in range(nh):
-            we = load(sw, base + e)
-            if we > wc or (we == wc and e < h):
-                rank = rank + 1
-    return wp.where(rank < max_components, 1, 0)
 
 
 @wp.kernel
